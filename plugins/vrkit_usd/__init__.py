@@ -1,0 +1,1 @@
+"""vrkit plugin (under construction)."""

@@ -1,0 +1,1 @@
+"""vrkit: viewpoint robustness for bird's-eye-view segmentation."""

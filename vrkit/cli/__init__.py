@@ -1,0 +1,1 @@
+"""The ``vrkit`` command line (see :func:`vrkit.cli.main.main`)."""

@@ -1,0 +1,1 @@
+"""Rigs and cameras (under construction)."""
