@@ -1,0 +1,98 @@
+"""Content-addressed caching and atomic writes, shared by renders, stage outputs and reports.
+
+Nothing vrkit writes is ever half-written: every file goes to a temporary sibling first and is
+moved into place with ``os.replace``, which is atomic on POSIX and Windows.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+__all__ = ["cache_root", "stable_hash", "atomic_path", "atomic_write_bytes", "atomic_write_text"]
+
+#: Environment variable overriding where caches live (shared storage on a cluster, say).
+CACHE_ENV = "VRKIT_CACHE"
+
+
+def cache_root() -> Path:
+    """The cache folder: ``$VRKIT_CACHE`` or ``~/.cache/vrkit``."""
+    return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "vrkit")
+
+
+def _canonical(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _canonical(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(obj, (list, tuple)):
+        return [_canonical(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return {"__ndarray__": obj.dtype.str, "shape": list(obj.shape), "data": obj.tolist()}
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    if isinstance(obj, float):
+        return float.hex(obj)  # exact: 0.1 + 0.2 and 0.3 must not collide or differ by formatting
+    if isinstance(obj, Path):
+        return str(obj)
+    if hasattr(obj, "to_dict"):
+        return {"__type__": type(obj).__name__, **_canonical(obj.to_dict())}
+    if obj is None or isinstance(obj, (str, int, bool)):
+        return obj
+    raise TypeError(f"stable_hash: cannot hash a {type(obj).__name__}; give plain data or an object with to_dict()")
+
+
+def stable_hash(obj: Any, length: int = 16) -> str:
+    """A hex digest of ``obj`` that is the same in every process and on every machine.
+
+    Dict order does not matter; floats are hashed exactly; objects with ``to_dict()`` (rigs, grids)
+    hash by value.
+
+    Example:
+        >>> stable_hash({"b": 1, "a": [1.5, "x"]}) == stable_hash({"a": [1.5, "x"], "b": 1})
+        True
+    """
+    text = json.dumps(_canonical(obj), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:length]
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path next to ``path``; on success move it onto ``path``, else delete it.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> target = pathlib.Path(tempfile.mkdtemp()) / "out.txt"
+        >>> with atomic_path(target) as tmp:
+        ...     _ = tmp.write_text("done")
+        >>> target.read_text()
+        'done'
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
