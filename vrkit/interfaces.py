@@ -140,6 +140,10 @@ class BEVModel(nn.Module, ABC):
     #: Image height and width must be multiples of this.
     image_stride: ClassVar[int] = 1
 
+    #: Shell patterns of parameter names that legitimately get no gradient from a forward pass
+    #: (e.g. a head used only in another mode); the conformance kit's gradient check skips them.
+    unused_parameters: ClassVar[tuple[str, ...]] = ()
+
     @classmethod
     def example_options(cls) -> dict[str, Any]:
         """Options for a small, fast instance: used by :mod:`vrkit.testing` and ``vrkit plugins --check``."""
