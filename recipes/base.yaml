@@ -1,0 +1,52 @@
+# Shared settings of the CPU-sized recipes (pitch_sweep.yaml, smoke.yaml include this file).
+# Every field is documented by `vrkit run --schema`. Units: degrees and metres.
+
+seed: 0
+
+data:
+  adapter: procedural        # the built-in procedural world: renders any rig, so oracles are possible
+  options:                   # ProceduralWorld's constructor arguments (see its docstring)
+    seed: 0                  # the towns and traffic; data does not depend on the top-level seed
+    scenes: {train: 8, test: 4}
+    frames_per_scene: 40     # at 10 Hz: 320 training and 160 test frames per rig
+  train_split: train         # training towns
+  test_split: test           # other towns, never seen in training
+
+rigs:
+  # The nuScenes CAM_FRONT calibration, full frame shrunk to 176x96 (divisible by LSS's stride 8).
+  # The feasibility prototype reached vehicle IoU 0.33 at this size on a CPU.
+  source: {preset: nuscenes_front, resize: [176, 96]}
+
+grid:                        # front camera only: 50 m ahead, 25 m either side, 0.5 m cells (100x100)
+  x: [0.0, 50.0]
+  y: [-25.0, 25.0]
+  resolution: 0.5
+  classes: {vehicle: ["vehicle.*"]}
+
+model:
+  name: lss                  # Lift-Splat-Shoot; `cvt` is the other built-in model
+  options: {}                # small CPU defaults (stride 8, depth 4..49 m in 1 m bins)
+
+train:
+  batch_size: 16
+  lr: 1.0e-3
+  weight_decay: 1.0e-7
+  schedule: cosine
+  loss: bce
+  pos_weight: 2.0
+  max_steps: 1000
+  num_workers: 0
+  image_size: null           # use the rig's image size
+  augment: false
+
+# Passed unchanged to lightning.Trainer: `--set trainer.accelerator=gpu --set trainer.devices=8
+# --set trainer.strategy=ddp` runs the same recipe on many GPUs.
+trainer:
+  accelerator: auto
+  devices: 1
+  precision: 32-true
+
+outputs:
+  plots: true
+  html: true
+  examples: 4

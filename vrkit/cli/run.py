@@ -1,0 +1,85 @@
+"""``vrkit run RECIPE [--set k=v ...] [--plan] [--only PATTERN] [--out DIR]``.
+
+The recipe is validated completely before anything runs (exit 2 and one line on a bad recipe).
+``--plan`` prints the stages and exits 0. Without it the stages go to the executor,
+``vrkit.runner.execute(plan, recipe, out_dir)``; until that module exists the plan is printed and
+the command says so and exits 2 rather than pretending to have run anything.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from pathlib import Path
+
+from vrkit.recipes import build_plan, load_recipe, schema_reference
+
+EXECUTOR = "vrkit.runner"
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    parser = sub.add_parser(
+        "run",
+        help="validate a recipe, show its plan of stages, run them",
+        description="Validate RECIPE, build its plan of stages (prepare, fit, transform, train, evaluate, report) "
+        "and run it. Degrees and metres in recipes and overrides.",
+    )
+    parser.add_argument("recipe", nargs="?", metavar="RECIPE", help="recipe YAML file, e.g. recipes/pitch_sweep.yaml")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a recipe value (YAML), e.g. --set train.max_steps=50 --set 'experiments[3].fractions=[0.5]'",
+    )
+    parser.add_argument("--plan", action="store_true", help="print the plan and exit without running anything")
+    parser.add_argument(
+        "--only",
+        action="append",
+        default=[],
+        metavar="PATTERN",
+        help="only stages whose id matches this shell pattern (repeatable), e.g. 'train/*' or 'evaluate/source/*'",
+    )
+    parser.add_argument("--with-deps", action="store_true", help="with --only: also the stages they depend on")
+    parser.add_argument("--out", metavar="DIR", help="output folder (overrides outputs.dir)")
+    parser.add_argument("--json", action="store_true", help="with --plan: print the plan as one JSON object")
+    parser.add_argument("--schema", action="store_true", help="print the recipe reference (every field) and exit")
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.schema:
+        print(schema_reference())
+        return 0
+    if not args.recipe:
+        print("vrkit run: error: a RECIPE file is required (or --schema for the reference)", file=sys.stderr)
+        return 2
+    overrides = list(args.overrides)
+    if args.out:
+        overrides.append(f"outputs.dir={json.dumps(args.out)}")  # a JSON string is a YAML scalar: no surprises
+    recipe = load_recipe(args.recipe, overrides)
+    plan = build_plan(recipe)
+    if args.only:
+        plan = plan.select(args.only, with_deps=args.with_deps)
+    if args.plan:
+        print(json.dumps(plan.to_dict(), indent=2) if args.json else plan.format())
+        return 0
+    try:
+        runner = importlib.import_module(EXECUTOR)
+    except ModuleNotFoundError as err:
+        if err.name != EXECUTOR:  # the runner exists but something it imports is missing: a real error
+            raise
+        runner = None
+    if runner is None or not hasattr(runner, "execute"):
+        print(plan.format())
+        print(
+            f"vrkit: error: the stage executor ({EXECUTOR}.execute) is not implemented yet; nothing was run "
+            "(use --plan to only print the plan)",
+            file=sys.stderr,
+        )
+        return 2
+    result = runner.execute(plan, recipe, Path(recipe.outputs.dir))
+    return int(result or 0)

@@ -1,0 +1,358 @@
+"""The plan: the stages a recipe runs, in dependency order, each keyed by what it depends on.
+
+Stage kinds and what each one's key covers (besides the keys of the stages it depends on):
+
+========== ==================================================== ===============================
+kind       one per                                              inputs hashed into the key
+========== ==================================================== ===============================
+prepare    split and rig: the source train and test sets, each  adapter (name, options, version),
+           target's test set, each target's train set when an   split name, the rig's cameras
+           oracle trains on it
+fit        synthesizer whose class sets ``requires_fit``        synthesizer, seed, trainer
+transform  synthesizer, target (or a multi-rig set), fraction   synthesizer, target cameras,
+                                                                fraction, seed
+train      experiment (and target / fraction where it trains    model, grid, train, trainer,
+           one model each)                                      seed, kind-specific settings
+evaluate   trained model and evaluation rig                     the calibration passed in
+report     the whole run                                        outputs, experiments, targets
+========== ==================================================== ===============================
+
+Prepared data does not depend on the recipe's ``seed`` or ``grid``: the adapter's options fix the
+frames (give it its own seed option), and BEV labels are rasterised from the boxes when training
+and evaluating. Stage ids are readable paths (``train/oracle/pitch+4``); ``--only`` matches them
+with shell patterns. Identical work (say ``source`` and ``source_star`` both needing the source
+model) is one stage.
+
+A runner must use only a stage's ``inputs``, its ``info`` labels and its dependencies' outputs,
+so that the key really covers everything the output depends on.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+from dataclasses import dataclass, field
+from typing import Any, Iterator, Sequence
+
+from vrkit.cache import stable_hash
+from vrkit.errors import ConfigError
+from vrkit.recipes.recipe import SOURCE, Experiment, Recipe
+
+__all__ = ["Stage", "Plan", "build_plan", "STAGE_KINDS", "PLAN_FORMAT"]
+
+STAGE_KINDS = ("prepare", "fit", "transform", "train", "evaluate", "report")
+
+#: Bumped when the meaning of a stage's inputs changes, so old outputs are not reused.
+PLAN_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One unit of work.
+
+    Args:
+        id: readable unique id, e.g. ``evaluate/source/pitch+4``.
+        kind: one of :data:`STAGE_KINDS`.
+        deps: ids of the stages whose outputs it reads.
+        key: :func:`vrkit.cache.stable_hash` of the kind, inputs, dependency keys and code version.
+        inputs: what the output depends on (rigs, plugin references, recipe sections).
+        info: labels for the runner and the report (experiment, rig label, deltas); not hashed.
+        dep_keys: the keys of ``deps`` in the same order, so a stage picked with ``--only`` still
+            knows where its inputs are stored.
+    """
+
+    id: str
+    kind: str
+    deps: tuple[str, ...]
+    key: str
+    inputs: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    info: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    dep_keys: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Stages in a topological order (every stage after its dependencies)."""
+
+    stages: tuple[Stage, ...]
+    name: str = ""
+
+    def __iter__(self) -> Iterator[Stage]:
+        return iter(self.stages)
+
+    def __len__(self) -> int:
+        return len(self.stages)
+
+    def __getitem__(self, stage_id: str) -> Stage:
+        for s in self.stages:
+            if s.id == stage_id:
+                return s
+        raise KeyError(stage_id)
+
+    def __contains__(self, stage_id: object) -> bool:
+        return any(s.id == stage_id for s in self.stages)
+
+    @property
+    def ids(self) -> tuple[str, ...]:
+        return tuple(s.id for s in self.stages)
+
+    @property
+    def keys(self) -> dict[str, str]:
+        """Stage id -> key."""
+        return {s.id: s.key for s in self.stages}
+
+    def of_kind(self, kind: str) -> tuple[Stage, ...]:
+        return tuple(s for s in self.stages if s.kind == kind)
+
+    def counts(self) -> dict[str, int]:
+        return {k: len(self.of_kind(k)) for k in STAGE_KINDS}
+
+    def summary(self) -> str:
+        """``"14 stages: 4 prepare, 0 fit, 0 transform, 4 train, 5 evaluate, 1 report"``."""
+        parts = ", ".join(f"{n} {k}" for k, n in self.counts().items())
+        return f"{len(self)} stage{'s' if len(self) != 1 else ''}: {parts}"
+
+    def select(self, patterns: str | Sequence[str], *, with_deps: bool = False) -> "Plan":
+        """The stages whose ids match any shell pattern (``train/*``, ``evaluate/*/pitch+4``).
+
+        With ``with_deps`` their dependencies, transitively, come too. Order is kept.
+
+        Raises:
+            ConfigError: a pattern matches no stage.
+        """
+        if isinstance(patterns, str):
+            patterns = [patterns]
+        chosen: set[str] = set()
+        for pattern in patterns:
+            hits = {s.id for s in self.stages if fnmatch.fnmatchcase(s.id, pattern)}
+            if not hits:
+                kinds = ", ".join(f"{k}/..." for k, n in self.counts().items() if n)
+                raise ConfigError(f"no stage matches {pattern!r}; stage ids look like {kinds} (see --plan)", key="--only")
+            chosen |= hits
+        if with_deps:
+            by_id = {s.id: s for s in self.stages}
+            todo = list(chosen)
+            while todo:
+                for dep in by_id[todo.pop()].deps:
+                    if dep not in chosen:
+                        chosen.add(dep)
+                        todo.append(dep)
+        return Plan(tuple(s for s in self.stages if s.id in chosen), self.name)
+
+    def format(self) -> str:
+        """A table (stage, kind, depends on, key) and the summary line."""
+        rows = [("STAGE", "KIND", "DEPENDS ON", "KEY")]
+        for s in self.stages:
+            rows.append((s.id, s.kind, _deps_text(s.deps), s.key))
+        widths = [max(len(r[i]) for r in rows) for i in range(3)]
+        lines = [f"{r[0]:<{widths[0]}}  {r[1]:<{widths[1]}}  {r[2]:<{widths[2]}}  {r[3]}".rstrip() for r in rows]
+        title = f"plan for {self.name}: " if self.name else ""
+        return "\n".join([*lines, "", title + self.summary()])
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly: ``{"name", "stages": [{"id", "kind", "deps", "dep_keys", "key"}], "counts"}``."""
+        return {
+            "name": self.name,
+            "stages": [
+                {"id": s.id, "kind": s.kind, "deps": list(s.deps), "dep_keys": list(s.dep_keys), "key": s.key}
+                for s in self.stages
+            ],
+            "counts": self.counts(),
+        }
+
+
+#: Settings that change how fast or how visibly a stage runs, not what it produces: not hashed.
+_NOT_RESULTS = {
+    "train": {"num_workers"},
+    "trainer": {"enable_progress_bar", "enable_model_summary", "log_every_n_steps", "logger", "enable_checkpointing",
+                "default_root_dir"},
+}
+
+
+def _trainer(recipe: Recipe) -> dict[str, Any]:
+    return {k: v for k, v in recipe.trainer.items() if k not in _NOT_RESULTS["trainer"]}
+
+
+def _deps_text(deps: Sequence[str]) -> str:
+    if not deps:
+        return "-"
+    if len(deps) <= 3:
+        return ", ".join(deps)
+    kinds = sorted({d.split("/", 1)[0] for d in deps})
+    return f"{len(deps)} stages ({', '.join(kinds)})"
+
+
+def _code_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("vrkit")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _cameras(rig: Any) -> list:
+    """A rig by value, without its name: renaming a target must not redo its data."""
+    return [c.to_dict() for c in rig.cameras]
+
+
+class _Builder:
+    def __init__(self, recipe: Recipe) -> None:
+        self.recipe = recipe
+        self.stages: dict[str, Stage] = {}
+        self.by_key: dict[tuple[str, str], str] = {}
+        self.code = _code_version()
+
+    def add(self, stage_id: str, kind: str, deps: Sequence[str], inputs: dict, info: dict | None = None) -> str:
+        """Add a stage unless the same work (kind and key) is already planned; return its id."""
+        deps = tuple(dict.fromkeys(deps))
+        dep_keys = tuple(self.stages[d].key for d in deps)
+        key = stable_hash({"format": PLAN_FORMAT, "code": self.code, "kind": kind, "inputs": inputs, "deps": dep_keys})
+        if (kind, key) in self.by_key:
+            return self.by_key[(kind, key)]
+        if stage_id in self.stages:  # same id, different work: a naming collision, never silent
+            raise ConfigError(f"two different stages would be called {stage_id!r}; rename an experiment or target")
+        self.stages[stage_id] = Stage(stage_id, kind, deps, key, inputs, dict(info or {}), dep_keys)
+        self.by_key[(kind, key)] = stage_id
+        return stage_id
+
+    # -- stage factories --------------------------------------------------------------------
+
+    def prepare(self, label: str, role: str) -> str:
+        r = self.recipe
+        split = r.data.train_split if role == "train" else r.data.test_split
+        rig = r.rig(label)
+        return self.add(
+            f"prepare/{label}/{role}",
+            "prepare",
+            (),
+            {"adapter": r.data.adapter, "split": split, "cameras": _cameras(rig)},
+            {"rig": label, "role": role, "split": split},
+        )
+
+    def fit(self, synth: str) -> str | None:
+        ref = self.recipe.synthesizers[synth]
+        if not getattr(ref.cls, "requires_fit", False):
+            return None
+        r = self.recipe
+        return self.add(
+            f"fit/{synth}",
+            "fit",
+            (self.prepare(SOURCE, "train"),),
+            {"synthesizer": ref, "seed": r.seed, "trainer": _trainer(r)},
+            {"synthesizer": synth},
+        )
+
+    def transform(self, synth: str, labels: Sequence[str], fraction: float, group: str) -> str:
+        r = self.recipe
+        deps = [self.prepare(SOURCE, "train")]
+        fitted = self.fit(synth)
+        if fitted:
+            deps.append(fitted)
+        return self.add(
+            f"transform/{synth}/{group}/{fraction:g}",
+            "transform",
+            deps,
+            {
+                "synthesizer": r.synthesizers[synth],
+                "targets": [_cameras(r.rig(t)) for t in labels],
+                "fraction": fraction,
+                "seed": r.seed,
+            },
+            {"synthesizer": synth, "targets": list(labels), "fraction": fraction},
+        )
+
+    def train(self, stage_id: str, exp: Experiment, deps: Sequence[str], mode: dict, info: dict) -> str:
+        r = self.recipe
+        spec = exp.train or r.train
+        train = {k: v for k, v in spec.to_dict().items() if k not in _NOT_RESULTS["train"]}
+        inputs = {"model": r.model, "grid": r.grid, "train": train, "trainer": _trainer(r), "seed": r.seed, **mode}
+        return self.add(stage_id, "train", deps, inputs, info)
+
+    def evaluate(self, stage_id: str, model: str, label: str, exp: Experiment, *, calibration: str | None = None,
+                 fraction: float | None = None) -> str:
+        r = self.recipe
+        inputs = {"calibration": None if calibration is None else _cameras(r.rig(calibration))}
+        info = {"experiment": exp.name, "kind": exp.kind, "rig": label, "deltas": r.deltas(label),
+                "fraction": fraction, "model": model}
+        return self.add(stage_id, "evaluate", (model, self.prepare(label, "test")), inputs, info)
+
+    # -- experiments ------------------------------------------------------------------------
+
+    def experiment(self, exp: Experiment) -> list[str]:
+        """Add the stages of one experiment; return its evaluate stage ids."""
+        source_train = self.prepare(SOURCE, "train")
+        info = {"experiment": exp.name, "kind": exp.kind}
+        evals = []
+        if exp.kind in ("source", "source_star"):
+            model = self.train(f"train/{exp.name}", exp, [source_train], {"mode": "source"}, info)
+            if exp.kind == "source":
+                for label in (SOURCE, *exp.targets):
+                    evals.append(self.evaluate(f"evaluate/{exp.name}/{label}", model, label, exp))
+            else:
+                for label in exp.targets:
+                    evals.append(self.evaluate(f"evaluate/{exp.name}/{label}", model, label, exp, calibration=SOURCE))
+        elif exp.kind == "extrinsic_aug":
+            bounds = {k: list(v) for k, v in (exp.bounds or {}).items()}
+            model = self.train(f"train/{exp.name}", exp, [source_train], {"mode": "extrinsic_aug", "bounds": bounds}, info)
+            for label in (SOURCE, *exp.targets):
+                evals.append(self.evaluate(f"evaluate/{exp.name}/{label}", model, label, exp))
+        elif exp.kind == "oracle":
+            for label in exp.targets:
+                model = self.train(f"train/{exp.name}/{label}", exp, [self.prepare(label, "train")], {"mode": "oracle"},
+                                   {**info, "rig": label})
+                evals.append(self.evaluate(f"evaluate/{exp.name}/{label}", model, label, exp))
+        elif exp.kind == "nvs":
+            synth = exp.synthesizer
+            for fraction in exp.fractions:
+                if exp.multi_rig:
+                    group = "multi" if len(exp.targets) == len(self.recipe.targets) else f"multi-{exp.name}"
+                    data = self.transform(synth, exp.targets, fraction, group)
+                    model = self.train(f"train/{exp.name}/{fraction:g}", exp, [source_train, data],
+                                       {"mode": "nvs", "fraction": fraction}, {**info, "fraction": fraction})
+                    for label in exp.targets:
+                        evals.append(self.evaluate(f"evaluate/{exp.name}/{label}/{fraction:g}", model, label, exp,
+                                                   fraction=fraction))
+                else:
+                    for label in exp.targets:
+                        data = self.transform(synth, [label], fraction, label)
+                        model = self.train(f"train/{exp.name}/{label}/{fraction:g}", exp, [source_train, data],
+                                           {"mode": "nvs", "fraction": fraction},
+                                           {**info, "rig": label, "fraction": fraction})
+                        evals.append(self.evaluate(f"evaluate/{exp.name}/{label}/{fraction:g}", model, label, exp,
+                                                   fraction=fraction))
+        else:  # the schema refuses other kinds; this guards additions to EXPERIMENT_KINDS
+            raise ConfigError(f"no plan for experiment kind {exp.kind!r}", key=f"experiments.{exp.name}")
+        return evals
+
+
+def build_plan(recipe: Recipe) -> Plan:
+    """The stages ``recipe`` runs, in a topological order.
+
+    Example:
+        >>> plan = build_plan(load_recipe("recipes/smoke.yaml"))  # doctest: +SKIP
+        >>> print(plan.summary())  # doctest: +SKIP
+        8 stages: 3 prepare, 0 fit, 0 transform, 2 train, 4 evaluate, 1 report
+    """
+    b = _Builder(recipe)
+    b.prepare(SOURCE, "train")
+    evals: list[str] = []
+    for exp in recipe.experiments:
+        evals.extend(b.experiment(exp))
+    outputs = recipe.outputs.to_dict()
+    b.add(
+        "report",
+        "report",
+        evals,
+        {
+            "outputs": outputs,
+            # Names and settings label the report; training settings reach it through the evaluate keys.
+            "experiments": [{k: v for k, v in e.to_dict().items() if k != "train"} for e in recipe.experiments],
+            "targets": {t.name: recipe.deltas(t.name) for t in recipe.targets},
+            "name": recipe.name,
+        },
+        {"dir": outputs["dir"]},
+    )
+    # Every dependency points to an earlier kind, so grouping by kind keeps a topological order
+    # (and lets a runner make all data first).
+    order = sorted(b.stages.values(), key=lambda s: STAGE_KINDS.index(s.kind))
+    return Plan(tuple(order), recipe.name)

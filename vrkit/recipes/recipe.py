@@ -1,0 +1,198 @@
+"""Typed, validated recipes: what :func:`vrkit.recipes.load_recipe` returns.
+
+Everything here is a frozen dataclass in code units (radians, metres). The resolved YAML-level
+configuration (recipe units, defaults filled in) stays available as :meth:`Recipe.to_dict`.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # vrkit.rig imports torch; the annotations need no import at run time
+    from vrkit.rig import RigSpec
+
+from vrkit.cache import stable_hash
+from vrkit.data.bev import BEVGrid
+from vrkit.errors import ConfigError
+
+__all__ = ["PluginRef", "DataSpec", "Experiment", "TrainSpec", "OutputsSpec", "Recipe", "SOURCE"]
+
+#: The label of the source rig in stage ids and results; no target may use it.
+SOURCE = "source"
+
+
+@dataclass(frozen=True)
+class PluginRef:
+    """A plugin named by a recipe: its kind, registered name, options and provenance.
+
+    ``distribution`` and ``version`` come from the installed metadata and enter stage keys, so
+    upgrading a plugin reruns what it produced. ``cls`` is the loaded class (not compared).
+    """
+
+    kind: str
+    name: str
+    options: dict[str, Any] = field(default_factory=dict)
+    distribution: str = ""
+    version: str = ""
+    cls: type | None = field(default=None, compare=False, repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "name": self.name,
+            "options": copy.deepcopy(self.options),
+            "distribution": self.distribution,
+            "version": self.version,
+        }
+
+    def create(self, **extra: Any) -> Any:
+        """An instance built with the recipe's options plus ``extra`` (e.g. ``grid=`` for models)."""
+        if self.cls is None:
+            from vrkit.registry import default_registry
+
+            return default_registry().create(self.kind, self.name, **self.options, **extra)
+        return self.cls(**self.options, **extra)
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    adapter: PluginRef
+    train_split: str = "train"
+    test_split: str = "test"
+
+    @property
+    def options(self) -> dict[str, Any]:
+        return self.adapter.options
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One experiment of the recipe.
+
+    Args:
+        kind: ``source``, ``source_star``, ``extrinsic_aug``, ``nvs`` or ``oracle``.
+        name: unique, readable; used in stage ids and results.
+        targets: names of the target rigs it evaluates on (resolved from ``'all'``).
+        synthesizer: the key of ``Recipe.synthesizers`` (nvs only).
+        fractions: fractions of the source training frames transformed (nvs only).
+        multi_rig: one model for all targets (nvs only).
+        bounds: ``{axis: (min, max)}`` radians of random rotation (extrinsic_aug only).
+        train: the effective training settings (the recipe's, with this experiment's overrides).
+    """
+
+    kind: str
+    name: str
+    targets: tuple[str, ...]
+    synthesizer: str | None = None
+    fractions: tuple[float, ...] = ()
+    multi_rig: bool = False
+    bounds: dict[str, tuple[float, float]] | None = None
+    train: "TrainSpec | None" = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "name": self.name,
+            "targets": list(self.targets),
+            "synthesizer": self.synthesizer,
+            "fractions": list(self.fractions),
+            "multi_rig": self.multi_rig,
+            "bounds": None if self.bounds is None else {k: list(v) for k, v in self.bounds.items()},
+            "train": None if self.train is None else self.train.to_dict(),
+        }
+
+
+@dataclass(frozen=True)
+class TrainSpec:
+    """Training hyper-parameters (see :data:`vrkit.recipes.schema.RECIPE` for each field's meaning)."""
+
+    batch_size: int = 8
+    lr: float = 1e-3
+    weight_decay: float = 1e-7
+    schedule: str = "cosine"
+    loss: str = "bce"
+    pos_weight: float = 2.0
+    max_steps: int = 1000
+    num_workers: int = 0
+    image_size: tuple[int, int] | None = None
+    augment: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["image_size"] = None if self.image_size is None else list(self.image_size)
+        return out
+
+
+@dataclass(frozen=True)
+class OutputsSpec:
+    dir: Path
+    plots: bool = True
+    html: bool = True
+    examples: int = 4
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"dir": str(self.dir), "plots": self.plots, "html": self.html, "examples": self.examples}
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A validated recipe.
+
+    ``source_rig`` and ``targets`` are :class:`vrkit.rig.RigSpec` values (targets carry their
+    ``deltas`` and are named uniquely); ``trainer`` is the plain mapping handed to
+    ``lightning.Trainer``. :meth:`to_dict` is the fully resolved configuration (includes merged,
+    ``--set`` applied, defaults filled, relative paths made absolute), in recipe units.
+    """
+
+    name: str
+    seed: int
+    data: DataSpec
+    source_rig: "RigSpec"
+    targets: tuple["RigSpec", ...]
+    grid: BEVGrid
+    model: PluginRef
+    synthesizers: dict[str, PluginRef]
+    experiments: tuple[Experiment, ...]
+    train: TrainSpec
+    trainer: dict[str, Any]
+    outputs: OutputsSpec
+    path: Path | None = None
+    config: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        return copy.deepcopy(self.config)
+
+    def section_hash(self, name: str) -> str:
+        """:func:`vrkit.cache.stable_hash` of one resolved section (``"train"``, ``"rigs"``, ...)."""
+        if name not in self.config:
+            raise ConfigError(f"unknown recipe section {name!r}; expected one of {', '.join(self.config)}")
+        return stable_hash(self.config[name])
+
+    @property
+    def target_names(self) -> tuple[str, ...]:
+        return tuple(t.name for t in self.targets)
+
+    def rig(self, label: str) -> "RigSpec":
+        """The rig called ``label``: :data:`SOURCE` or a target's name."""
+        if label == SOURCE:
+            return self.source_rig
+        for t in self.targets:
+            if t.name == label:
+                return t
+        raise ConfigError(f"unknown rig {label!r}; expected {SOURCE!r} or one of {', '.join(self.target_names)}")
+
+    def deltas(self, label: str) -> dict[str, float]:
+        """The deltas (radians, metres) of rig ``label`` relative to the source rig; zeros dropped."""
+        rig, base = self.rig(label), dict(self.source_rig.deltas)
+        names = dict.fromkeys([*base, *rig.deltas])
+        out = {k: float(rig.deltas.get(k, 0.0)) - float(base.get(k, 0.0)) for k in names}
+        return {k: v for k, v in out.items() if abs(v) > 1e-12}
+
+    def experiment(self, name: str) -> Experiment:
+        for e in self.experiments:
+            if e.name == name:
+                return e
+        raise ConfigError(f"unknown experiment {name!r}; expected one of {', '.join(e.name for e in self.experiments)}")
