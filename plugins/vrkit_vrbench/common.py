@@ -1,0 +1,136 @@
+"""Pieces both layouts share: lazy frame lists, image reading, and the released BEV labels."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from vrkit.data.bev import BEVGrid
+from vrkit.data.boxes import Boxes3D
+from vrkit.data.frame import Frame
+from vrkit.errors import DataError
+
+__all__ = ["FrameEntry", "FrameList", "read_image", "image_size", "released_bev", "neighbour_map", "MISSING_LABELS"]
+
+#: What to do with a frame whose labels are absent: refuse, leave it out, or treat it as empty.
+MISSING_LABELS = ("error", "skip", "empty")
+
+
+@dataclass(frozen=True)
+class FrameEntry:
+    """Everything needed to read one frame, without reading it.
+
+    ``group`` names the episode (CARLA) or session (DRIVE Sim) folder the frame belongs to;
+    ``labels`` is what the layout's reader needs to find the boxes.
+    """
+
+    token: str
+    group: str
+    index: int
+    images: tuple[Path, ...]
+    labels: Any
+    rig: Any
+    neighbours: Mapping[int, int] = field(default_factory=dict)
+
+
+class FrameList(Sequence):
+    """A lazy sequence of frames: ``len`` and indexing are cheap, ``[i]`` reads frame i.
+
+    Args:
+        entries: one :class:`FrameEntry` per frame.
+        read: turns an entry into a :class:`~vrkit.data.Frame` (reads images and labels).
+    """
+
+    def __init__(self, entries: Sequence[FrameEntry], read: Callable[[FrameEntry], Frame]):
+        self.entries = tuple(entries)
+        self._read = read
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(len(self)))]
+        if not isinstance(index, (int, np.integer)):
+            raise TypeError(f"frame index must be an integer, got {type(index).__name__}")
+        n = len(self.entries)
+        if not -n <= index < n:
+            raise IndexError(f"frame index {index} out of range for {n} frames")
+        return self._read(self.entries[int(index) % n])
+
+
+def neighbour_map(indices: Sequence[int], start: int) -> list[dict[int, int]]:
+    """``{-1: i-1, +1: i+1}`` for frames whose file numbers are consecutive.
+
+    ``indices`` are the sorted file numbers of one episode, ``start`` the position of its first
+    frame in the whole frame list.
+    """
+    out = []
+    for k, idx in enumerate(indices):
+        nb = {}
+        if k > 0 and indices[k - 1] == idx - 1:
+            nb[-1] = start + k - 1
+        if k + 1 < len(indices) and indices[k + 1] == idx + 1:
+            nb[1] = start + k + 1
+        out.append(nb)
+    return out
+
+
+def read_image(path: Path) -> torch.Tensor:
+    """``[3, H, W]`` float32 RGB in [0, 1] from a JPEG or PNG file (8 or 16 bits)."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
+    if img is None:
+        raise DataError(f"{path}: cannot read the image (missing or not a JPEG/PNG file)")
+    scale = 65535.0 if img.dtype == np.uint16 else 255.0
+    rgb = np.ascontiguousarray(img[..., ::-1])
+    return torch.from_numpy(rgb.astype(np.float32)).permute(2, 0, 1).div_(scale)
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """``(width, height)`` of an image file."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DataError(f"{path}: cannot read the image (missing or not a JPEG/PNG file)")
+    return int(img.shape[1]), int(img.shape[0])
+
+
+def released_bev(boxes: Boxes3D, grid: BEVGrid) -> torch.Tensor:
+    """The BEV label the paper's loaders made: box bottoms filled with rounded vertices.
+
+    Both released loaders (CARLA and DRIVE Sim) take the four bottom corners of every kept box,
+    map each to the cell index ``round((p - min) / resolution)`` and fill the polygon with
+    ``cv2.fillPoly``, boundary included. A vertex on a cell edge thus lands on a cell centre, so a
+    released label is about half a cell larger towards +x and +y than the box; vrkit's own
+    :meth:`BEVGrid.rasterize` (used for training and evaluation) marks the cells whose centre
+    is inside the footprint instead. This function reproduces the released labels, to compare
+    with published numbers.
+
+    Returns:
+        ``[C, X, Y]`` float32 in {0, 1}, channels as ``grid.classes``.
+
+    Example:
+        >>> grid = BEVGrid(x=(0.0, 50.0), y=(-25.0, 25.0), resolution=0.5)
+        >>> box = Boxes3D.from_yaw([[12.0, 0.0, 0.8]], [[4.0, 2.0, 1.6]], [0.0], ["vehicle.car"])
+        >>> int(released_bev(box, grid).sum()), int(grid.rasterize(box).sum())
+        (45, 32)
+    """
+    _, nx, ny = grid.shape
+    out = np.zeros(grid.shape, dtype=np.float32)
+    if len(boxes):
+        bottoms = boxes.corners()[:, :4, :2].numpy()
+        lo = np.array([grid.x[0], grid.y[0]])
+        for k in range(len(boxes)):
+            c = grid.class_of(boxes.category[k])
+            if c is None:
+                continue
+            pts = np.round((bottoms[k] - lo) / grid.resolution).astype(np.int32)
+            # fillPoly takes (column, row) = (j, i): the label is indexed [x_index, y_index].
+            channel = np.ascontiguousarray(out[c])
+            cv2.fillPoly(channel, [pts[:, ::-1].copy()], 1.0)
+            out[c] = channel
+    return torch.from_numpy(out)

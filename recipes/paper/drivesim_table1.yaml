@@ -1,0 +1,83 @@
+# The paper's Table 1 setting on its released DRIVE Sim data: a CVT model evaluated on the
+# default front-camera viewpoint and on the six target viewpoints of Table 1, with the Source,
+# Source* and extrinsic-augmentation baselines and an NVS column.
+#
+#   vrkit run recipes/paper/drivesim_table1.yaml --set data.options.root=/data/DRIVESim_datasets
+#   vrkit run recipes/paper/drivesim_table1.yaml --plan --set data.options.root=/data/DRIVESim_datasets
+#
+# ROOT is the release's DRIVESim_datasets folder (frames/, sql_template/); the shipped
+# rgb_jpeg_rectified images are used, or the raw f-theta ones are rectified to 50 degrees on the
+# fly (data.options.images: raw). Conventions and layout: docs/vrbench.md.
+#
+# DRIVE Sim is TEST ONLY. In the paper the model is trained on 30k real images of an internal
+# rig; vrkit recipes cannot yet evaluate a model trained elsewhere (a checkpoint) or take their
+# training frames from another adapter (see docs/vrbench.md). Until they can, this recipe trains
+# on the source viewpoint's own frames (train_split: test), i.e. the paper's train-and-test-in-sim
+# reference (35.4% IoU on average in its section 6), which shares scenes with every test set.
+# Read its Source column as an in-domain upper bound, not as Table 1's real-to-sim numbers.
+#
+# Targets are named after the viewpoint folders; deltas are vrkit's (pitch + looks up, metres).
+# The release's table lists viewpoints 7 and 8 as "+5" and "+10" DriveWorks pitch, which looks
+# DOWN (README: "-5 / -10 degrees, looking downwards"); the adapter refuses a target whose sign
+# disagrees with the data.
+
+name: drivesim_table1
+seed: 0
+
+data:
+  adapter: vrbench
+  options:
+    root: null                   # required: --set data.options.root=PATH
+    layout: drivesim
+  train_split: test              # DRIVE Sim has no training split: see above
+  test_split: test
+
+rigs:
+  # Names the source viewpoint (idx 0); frames carry the rectified 50-degree pinhole and the
+  # session rig's pose.
+  source: {preset: nuscenes_front, resize: [480, 224], name: camera_front_wide_120fov_0}
+  targets:                       # Table 1's rows
+    - {name: camera_front_wide_120fov_8, perturb: {pitch: -10}}
+    - {name: camera_front_wide_120fov_7, perturb: {pitch: -5}}
+    - {name: camera_front_wide_120fov_10, perturb: {pitch: 5}}
+    - {name: camera_front_wide_120fov_2, perturb: {depth: 1.5}}
+    - {name: camera_front_wide_120fov_3, perturb: {height: 0.2}}
+    - {name: camera_front_wide_120fov_6, perturb: {height: 0.8}}
+    # The release's other viewpoints: idx 4, 5 (height 0.4, 0.6), 9 (pitch -10, height 0.6), 11 (pitch +10).
+
+grid:                            # the released labels' grid: 100 m x 100 m at 0.5 m
+  x: [-50.0, 50.0]
+  y: [-50.0, 50.0]
+  resolution: 0.5
+  classes: {vehicle: ["vehicle.*"]}
+
+model:
+  name: cvt                      # Table 1 reports CVT
+  options: {}
+
+synthesizers:
+  homography: {name: homography, options: {}}
+
+train:
+  batch_size: 8
+  lr: 4.0e-3
+  schedule: onecycle
+  loss: focal
+  max_steps: 3000
+  image_size: [480, 224]         # the released loader's CVT input size (resized, no crop)
+
+experiments:
+  - {kind: source}               # Source: trained on idx 0, evaluated on every viewpoint
+  - {kind: source_star}          # Source*: target images with the source calibration
+  - {kind: extrinsic_aug}        # Extr Aug: random rotations within the targets' pitch range
+  - {kind: nvs, synthesizer: homography, fractions: [0.25, 0.5, 1.0]}   # "Ours": best of 25/50/100 %
+
+trainer:
+  accelerator: auto
+  devices: 1
+  precision: 32-true
+
+outputs:
+  plots: true
+  html: true
+  examples: 2
