@@ -1,4 +1,4 @@
-"""The three plugin interfaces. A plugin subclasses one and registers it under an entry point.
+"""The plugin interfaces. A plugin subclasses one and registers it under an entry point.
 
 ``RigSpec`` (in :mod:`vrkit.rig`) is the fourth core abstraction; it is a plain value type, not
 a plugin interface. :mod:`vrkit.testing` checks any implementation against these contracts.
@@ -6,7 +6,9 @@ a plugin interface. :mod:`vrkit.testing` checks any implementation against these
 
 from __future__ import annotations
 
+import os
 from abc import ABC, abstractmethod
+from pathlib import Path
 from typing import Any, ClassVar, Mapping, Sequence
 
 import torch
@@ -18,7 +20,7 @@ from vrkit.data.frame import Frame
 from vrkit.errors import ConfigError, ShapeError, UnsupportedRigError
 from vrkit.rig import RigSpec
 
-__all__ = ["DatasetAdapter", "ViewSynthesizer", "BEVModel"]
+__all__ = ["DatasetAdapter", "ViewSynthesizer", "BEVModel", "Exporter"]
 
 
 class DatasetAdapter(ABC):
@@ -178,3 +180,23 @@ def _check_bev_inputs(module: BEVModel, args: tuple) -> None:
         raise ShapeError(
             f"{type(module).__name__}: image size {dims['W']}x{dims['H']} must be divisible by the stride {s}"
         )
+
+
+class Exporter(ABC):
+    """Writes frames as a data set in another format, so training code outside vrkit can use them.
+
+    Subclasses take their options as keyword arguments (``vrkit export FORMAT:key=value ...``)
+    and implement :meth:`export`. The output must appear atomically: write to a temporary
+    folder and rename it, so an interrupted export leaves nothing half-written.
+    """
+
+    @classmethod
+    def example_options(cls) -> dict[str, Any]:
+        """Options for a small, fast instance: used by :mod:`vrkit.testing` and ``vrkit plugins --check``."""
+        return {}
+
+    @abstractmethod
+    def export(
+        self, splits: Mapping[str, Sequence[Frame]], out: str | os.PathLike, *, overwrite: bool = False, progress: bool = False
+    ) -> Path:
+        """Write ``{split name: frames}`` to the folder ``out``; refuse an existing ``out`` unless ``overwrite``."""

@@ -1,6 +1,6 @@
 """The plugin registry: datasets, view synthesizers and BEV models found through entry points.
 
-A plugin is a class registered under an entry point of one of three groups (see :data:`KINDS`)::
+A plugin is a class registered under an entry point of one of the groups in :data:`KINDS`::
 
     [project.entry-points."vrkit.bev_models"]
     mymodel = "my_package.model:MyModel"
@@ -63,6 +63,7 @@ KINDS: dict[str, str] = {
     "datasets": "vrkit.datasets",
     "synthesizers": "vrkit.synthesizers",
     "bev_models": "vrkit.bev_models",
+    "exporters": "vrkit.exporters",
 }
 
 #: Environment variable listing blocked plugins, comma separated, each ``name`` or ``kind:name``.
@@ -71,7 +72,7 @@ DISABLE_ENV = "VRKIT_DISABLE_PLUGINS"
 IN_PROCESS = "<in-process>"
 UNKNOWN_DIST = "<unknown>"
 
-_BASES = {"datasets": "DatasetAdapter", "synthesizers": "ViewSynthesizer", "bev_models": "BEVModel"}
+_BASES = {"datasets": "DatasetAdapter", "synthesizers": "ViewSynthesizer", "bev_models": "BEVModel", "exporters": "Exporter"}
 _GROUP_TO_KIND = {group: kind for kind, group in KINDS.items()}
 
 

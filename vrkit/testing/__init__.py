@@ -31,6 +31,7 @@ from vrkit.testing._base import Check, ConformanceError, plugin_class, plugin_la
 from vrkit.testing.bev import BEV_CHECKS, DEFAULT_GRID, bev_inputs, check_bev_model
 from vrkit.testing.boring import BoringBEVModel, BoringDataset, BoringSynthesizer, boring_frame, boring_rig
 from vrkit.testing.dataset import DATASET_CHECKS, check_dataset_adapter
+from vrkit.testing.exporter import EXPORTER_CHECKS, check_exporter
 from vrkit.testing.synthesizer import SYNTHESIZER_CHECKS, check_view_synthesizer
 
 __all__ = [
@@ -41,6 +42,7 @@ __all__ = [
     "check_bev_model",
     "check_view_synthesizer",
     "check_dataset_adapter",
+    "check_exporter",
     "check_plugin",
     "checks_for",
     "parametrize_with_checks",
@@ -51,11 +53,12 @@ __all__ = [
     "boring_frame",
 ]
 
-_CHECKS = {"bev_models": BEV_CHECKS, "synthesizers": SYNTHESIZER_CHECKS, "datasets": DATASET_CHECKS}
+_CHECKS = {"bev_models": BEV_CHECKS, "synthesizers": SYNTHESIZER_CHECKS, "datasets": DATASET_CHECKS, "exporters": EXPORTER_CHECKS}
 _RUNNERS: dict[str, Callable[..., None]] = {
     "bev_models": check_bev_model,
     "synthesizers": check_view_synthesizer,
     "datasets": check_dataset_adapter,
+    "exporters": check_exporter,
 }
 
 
@@ -65,10 +68,10 @@ def kind_of(obj_or_kind: Any) -> str:
         if obj_or_kind not in _CHECKS:
             raise ConfigError(f"unknown plugin kind {obj_or_kind!r}; expected one of {', '.join(_CHECKS)}", key="kind")
         return obj_or_kind
-    from vrkit.interfaces import BEVModel, DatasetAdapter, ViewSynthesizer
+    from vrkit.interfaces import BEVModel, DatasetAdapter, Exporter, ViewSynthesizer
 
     cls = plugin_class(obj_or_kind)
-    for kind, base in (("bev_models", BEVModel), ("synthesizers", ViewSynthesizer), ("datasets", DatasetAdapter)):
+    for kind, base in (("bev_models", BEVModel), ("synthesizers", ViewSynthesizer), ("datasets", DatasetAdapter), ("exporters", Exporter)):
         if cls is not None and issubclass(cls, base):
             return kind
     raise ConfigError(
