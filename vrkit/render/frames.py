@@ -1,0 +1,233 @@
+"""Frames from rendered scenes: images, depth, labels, boxes with visibility, lidar; cached on disk.
+
+Shared by every renderable adapter (``procedural``, ``usd``): an adapter says which scenes and
+times make a split, and :class:`RenderedFrames` renders each frame on first read, stores its
+arrays under :func:`vrkit.cache.cache_root` and reads them back after that.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from vrkit.cache import atomic_write_bytes, cache_root, stable_hash
+from vrkit.data.boxes import Boxes3D
+from vrkit.data.frame import Frame
+from vrkit.render.lidar import Lidar, sparse_depth
+from vrkit.render.renderer import Renderer
+from vrkit.render.usd import StageContents, boxes_at
+
+__all__ = ["RENDER_VERSION", "FrameSettings", "FrameEntry", "RenderedFrames", "render_arrays", "frame_from_arrays", "SceneLoader"]
+
+#: Bump when rendering changes what a cached frame contains.
+RENDER_VERSION = "render-2"
+
+
+@dataclass(frozen=True)
+class FrameSettings:
+    """What a rendered frame contains.
+
+    Args:
+        lidar: simulate the roof lidar (points and per-camera sparse depth).
+        lidar_azimuth_steps: lidar firings per revolution.
+        label_range: boxes farther than this (metres, horizontally from the ego) are left out.
+        shadows: cast shadow rays.
+        cache: store rendered frames on disk.
+    """
+
+    lidar: bool = True
+    lidar_azimuth_steps: int = 1024
+    label_range: float = 60.0
+    shadows: bool = True
+    cache: bool = True
+
+    def to_dict(self) -> dict:
+        return {"lidar": self.lidar, "lidar_azimuth_steps": self.lidar_azimuth_steps, "label_range": self.label_range, "shadows": self.shadows}
+
+
+@dataclass(frozen=True)
+class FrameEntry:
+    """One frame of a split: which scene (a key the loader understands), which time, and the
+    rig it is taken with."""
+
+    scene: Any
+    index: int
+    time: float
+    rig: Any
+    token: str = ""
+
+
+class SceneLoader:
+    """Loads scenes by key and keeps the last few in memory (reading a stage and building its
+    BVH costs far more than a frame)."""
+
+    def __init__(self, load: Callable[[Any], StageContents], keep: int = 2) -> None:
+        self._load = load
+        self._keep = keep
+        self._memo: OrderedDict = OrderedDict()
+        self._pid = os.getpid()
+
+    def __getstate__(self) -> dict:
+        # Loaded scenes hold Embree state that neither pickles nor survives a fork: reload them.
+        return {"_load": self._load, "_keep": self._keep}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["_load"], state["_keep"])
+
+    def __call__(self, key: Any, shadows: bool = True) -> tuple[StageContents, Renderer]:
+        if self._pid != os.getpid():  # a forked data-loader worker: the parent's BVHs are unusable
+            self._memo.clear()
+            self._pid = os.getpid()
+        k = (stable_hash(key), shadows)
+        if k in self._memo:
+            self._memo.move_to_end(k)
+            return self._memo[k]
+        contents = self._load(key)
+        value = (contents, Renderer(contents.scene, shadows=shadows))
+        self._memo[k] = value
+        while len(self._memo) > self._keep:
+            self._memo.popitem(last=False)
+        return value
+
+
+def render_arrays(renderer: Renderer, rig, time: float, world_T_ego: np.ndarray, settings: FrameSettings) -> dict[str, np.ndarray]:
+    """Render one frame into plain arrays (what the cache stores)."""
+    out = renderer.render(rig, time, world_T_ego)
+    center, size, rot, cats, insts = boxes_at(renderer.scene, time, world_T_ego)
+    keep = np.hypot(center[:, 0], center[:, 1]) <= settings.label_range if len(center) else np.zeros(0, bool)
+    vis = np.array([out.visibility(int(i)) for i in insts[keep]], dtype=np.float64)
+    arrays = {
+        "rgb": np.clip(np.rint(out.rgb * 255), 0, 255).astype(np.uint8),
+        "depth": out.depth.astype(np.float32),
+        "semantic": out.semantic.astype(np.int16),
+        "instance": out.instance.astype(np.int32),
+        "ego_pose": np.asarray(world_T_ego, dtype=np.float64),
+        "box_center": center[keep],
+        "box_size": size[keep],
+        "box_rotation": rot[keep],
+        "box_category": np.array([c for c, k in zip(cats, keep) if k], dtype=str),
+        "box_instance": insts[keep],
+        "box_visibility": vis,
+        "time": np.array(time),
+    }
+    if settings.lidar:
+        lidar = Lidar(azimuth_steps=settings.lidar_azimuth_steps)
+        pts = lidar.scan(renderer, world_T_ego, time)
+        arrays["lidar_points"] = pts
+        arrays["lidar_depth"] = np.stack([sparse_depth(pts, cam) for cam in rig.cameras])
+    return arrays
+
+
+def frame_from_arrays(arrays: dict[str, np.ndarray], rig, *, scene: str, token: str, neighbours: dict[int, int]) -> Frame:
+    """A :class:`~vrkit.data.Frame` from :func:`render_arrays` output."""
+    per_cam = lambda a, dtype: torch.from_numpy(np.ascontiguousarray(a)).to(dtype).unsqueeze(1)
+    boxes = Boxes3D(
+        center=torch.from_numpy(np.asarray(arrays["box_center"], dtype=np.float64).reshape(-1, 3)),
+        size=torch.from_numpy(np.asarray(arrays["box_size"], dtype=np.float64).reshape(-1, 3)),
+        rotation=torch.from_numpy(np.asarray(arrays["box_rotation"], dtype=np.float64).reshape(-1, 3, 3)),
+        category=tuple(str(c) for c in arrays["box_category"]),
+        instance=torch.from_numpy(np.asarray(arrays["box_instance"], dtype=np.int64).reshape(-1)),
+        visibility=torch.from_numpy(np.asarray(arrays["box_visibility"], dtype=np.float64).reshape(-1)),
+    )
+    return Frame(
+        images=torch.from_numpy(arrays["rgb"].astype(np.float32) / 255.0),
+        rig=rig,
+        boxes=boxes,
+        ego_pose=arrays["ego_pose"],
+        scene=scene,
+        timestamp=float(arrays["time"]),
+        token=token,
+        depth=per_cam(arrays["depth"], torch.float32),
+        lidar_depth=per_cam(arrays["lidar_depth"], torch.float32) if "lidar_depth" in arrays else None,
+        lidar_points=torch.from_numpy(arrays["lidar_points"]) if "lidar_points" in arrays else None,
+        semantics=per_cam(arrays["semantic"], torch.int64),
+        instances=per_cam(arrays["instance"], torch.int64),
+        valid=_lens_mask(rig),
+        neighbours=neighbours,
+    )
+
+
+def _lens_mask(rig) -> torch.Tensor | None:
+    """``[N, 1, H, W]`` pixels inside each camera's field of view; None when all are (pinholes)."""
+    masks = [cam.fov_mask() for cam in rig.cameras]
+    if all(bool(m.all()) for m in masks):
+        return None
+    return torch.stack(masks).unsqueeze(1)
+
+
+class RenderedFrames(Sequence[Frame]):
+    """A lazy, indexable sequence of rendered frames (what ``DatasetAdapter.frames`` returns).
+
+    Args:
+        entries: the frames, in order; consecutive entries of one scene are temporal neighbours.
+        loader: turns an entry's scene key into ``(StageContents, Renderer)``.
+        settings: what each frame contains.
+        namespace: cache folder name (the adapter's name).
+        version: extra text in the cache key (the adapter's code version).
+    """
+
+    def __init__(self, entries: list[FrameEntry], loader: SceneLoader, settings: FrameSettings, namespace: str, version: str = "") -> None:
+        self.entries = list(entries)
+        self.loader = loader
+        self.settings = settings
+        self.namespace = namespace
+        self.version = version
+        self._neighbours = []
+        for k, e in enumerate(self.entries):
+            nb = {}
+            for off in (-1, 1):
+                j = k + off
+                if 0 <= j < len(self.entries) and self.entries[j].scene == e.scene and self.entries[j].index == e.index + off:
+                    nb[off] = j
+            self._neighbours.append(nb)
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def cache_path(self, k: int):
+        e = self.entries[k]
+        key = stable_hash({"scene": e.scene, "index": e.index, "time": e.time, "rig": e.rig.to_dict(),
+                           "settings": self.settings.to_dict(), "version": [RENDER_VERSION, self.version]})
+        return cache_root() / self.namespace / "frames" / key[:2] / f"{key}.npz"
+
+    def arrays(self, k: int) -> dict[str, np.ndarray]:
+        """The cached arrays of frame ``k`` (rendered now if missing)."""
+        path = self.cache_path(k)
+        if self.settings.cache and path.is_file():
+            try:
+                with np.load(path, allow_pickle=False) as data:
+                    return {name: data[name] for name in data.files}
+            except (OSError, ValueError):
+                pass  # a damaged cache entry is rendered again
+        e = self.entries[k]
+        contents, renderer = self.loader(e.scene, self.settings.shadows)
+        ego = contents.scene.ego.at(e.time) if contents.scene.ego is not None else np.eye(4)
+        arrays = render_arrays(renderer, e.rig, e.time, ego, self.settings)
+        if self.settings.cache:
+            buf = io.BytesIO()
+            np.savez(buf, **arrays)
+            atomic_write_bytes(path, buf.getvalue())
+        return arrays
+
+    def __getitem__(self, k):  # type: ignore[override]
+        if isinstance(k, slice):
+            return [self[i] for i in range(*k.indices(len(self)))]
+        if k < 0:
+            k += len(self)
+        if not 0 <= k < len(self):
+            raise IndexError(f"frame index {k} out of range for {len(self)} frames")
+        e = self.entries[k]
+        return frame_from_arrays(self.arrays(k), e.rig, scene=str(e.token.rsplit("/", 1)[0]), token=e.token, neighbours=dict(self._neighbours[k]))
+
+    def render_all(self, progress: bool = True) -> None:
+        """Render (and cache) every frame, with a progress bar."""
+        from tqdm import tqdm
+
+        for k in tqdm(range(len(self)), desc=f"render {self.namespace}", unit="frame", disable=not progress):
+            self.arrays(k)
