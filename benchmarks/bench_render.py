@@ -7,6 +7,7 @@ all outputs (RGB with shadows, depth, semantics, instances, visibility), the sam
 and its per-camera sparse depth, and, measured in the same run on the same rays, the raw time of
 trimesh's Embree ``intersects_first`` for the primary rays alone on the frame's full geometry.
 Targets on a 2-core machine: >= 30 frames/s at 352x128, render <= 2.5x the raw primary-ray time.
+The raw baseline and the render take turns call by call, so a busy machine slows both alike.
 """
 
 from __future__ import annotations
@@ -19,15 +20,18 @@ import time
 import numpy as np
 
 
-def _best(fn, repeats: int) -> float:
-    """Median CPU-seconds per call (process time: other processes on the machine do not count)."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        t = time.process_time()
+def _interleaved(fns: dict, repeats: int) -> dict:
+    """Median CPU-seconds per call of each function (process time: other processes on the
+    machine do not count), the functions taking turns so that each sees the same load."""
+    times = {name: [] for name in fns}
+    for fn in fns.values():
         fn()
-        times.append(time.process_time() - t)
-    return float(np.median(times))
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t = time.process_time()
+            fn()
+            times[name].append(time.process_time() - t)
+    return {name: float(np.median(ts)) for name, ts in times.items()}
 
 
 def main() -> None:
@@ -62,11 +66,12 @@ def main() -> None:
     for w, h in ((352, 128), (480, 224)):
         rig = world.source_rig().resized(w, h)
         o, d = renderer.primary_rays(rig, entry.time, ego)
-        raw = _best(lambda: full.intersects_first(o, d), args.frames)
         no_lidar = FrameSettings(lidar=False)
         with_lidar = FrameSettings(lidar=True)
-        render = _best(lambda: render_arrays(renderer, rig, entry.time, ego, no_lidar), args.frames)
-        lidar = _best(lambda: render_arrays(renderer, rig, entry.time, ego, with_lidar), max(args.frames // 3, 3))
+        t = _interleaved({"raw": lambda: full.intersects_first(o, d),
+                          "render": lambda: render_arrays(renderer, rig, entry.time, ego, no_lidar)}, args.frames)
+        raw, render = t["raw"], t["render"]
+        lidar = _interleaved({"lidar": lambda: render_arrays(renderer, rig, entry.time, ego, with_lidar)}, max(args.frames // 3, 3))["lidar"]
         print(f"{w}x{h}: render {1 / render:6.1f} frames/s ({render * 1e3:.1f} ms), with lidar {1 / lidar:6.1f} frames/s "
               f"({lidar * 1e3:.1f} ms); raw Embree primary rays {raw * 1e3:.1f} ms; render / raw = {render / raw:.2f}")
 

@@ -120,6 +120,38 @@ class Intersector:
     def _rays32(self, o: np.ndarray, d: np.ndarray):
         return (np.asarray(o, dtype=np.float64) - self._centre).astype(np.float32), np.ascontiguousarray(d, dtype=np.float32)
 
+    @property
+    def compiled(self) -> bool:
+        """True when queries go to Embree (and the ``*_f32`` fast paths apply)."""
+        return self._embree is not None
+
+    def origin_f32(self, point: np.ndarray, n: int) -> np.ndarray:
+        """``[n, 3]`` float32 copies of one ray origin in Embree's re-centred frame.
+
+        Rays that share an origin (a camera's) are converted once instead of per ray; the
+        values are those :meth:`first` computes row by row."""
+        out = np.empty((n, 3), np.float32)
+        out[:] = (np.asarray(point, dtype=np.float64) - self._centre).astype(np.float32)
+        return out
+
+    def first_f32(self, o32: np.ndarray, d32: np.ndarray):
+        """:meth:`first` on rays already in float32, origins from :meth:`origin_f32` (Embree only)."""
+        n = len(o32)
+        if n == 0:
+            return np.full(n, -1, dtype=np.int64), np.full(n, np.inf, np.float32), np.zeros(n, np.float32), np.zeros(n, np.float32)
+        res = self._embree.run(o32, d32, output=1)
+        # Embree reports a miss as primID -1 (its invalid id read as int32).
+        tri = res["primID"].astype(np.int64)
+        t = res["tfar"]
+        t[tri < 0] = np.inf
+        return tri, t, res["u"], res["v"]
+
+    def occluded_f32(self, o32: np.ndarray, d32: np.ndarray) -> np.ndarray:
+        """:meth:`occluded` on rays already in float32 and re-centred (Embree only)."""
+        if len(o32) == 0:
+            return np.zeros(0, dtype=bool)
+        return np.asarray(self._embree.run(o32, d32, query="OCCLUDED")) >= 0
+
     def first_index(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
         """Index of the first triangle each ray hits, ``[N]`` int (-1 for a miss); ``d`` unit."""
         if len(o) == 0 or self.num_faces == 0:

@@ -4,6 +4,12 @@ Static geometry is baked into one world-space BVH once per scene. Objects that m
 own BVH in their local frame; per frame the rays that can reach such an object (a cone or
 cylinder test on its bounding sphere) are moved into its frame instead of rebuilding anything,
 which keeps a frame's cost close to that of the primary rays on the static world.
+
+Per camera the rays go to Embree in float32 once (one shared origin, directions converted once)
+and shading runs only on hit pixels, gathering per-face tables with ``np.take`` and working
+channel by channel (``[3, M]``): numpy is several times slower on a trailing axis of 3 and on
+fancy-indexed rows. These choices keep every output bit-for-bit what the straightforward
+formulation gives (``tests/test_render.py`` holds a reference render).
 """
 
 from __future__ import annotations
@@ -29,6 +35,19 @@ _HAZE = np.array([0.80, 0.85, 0.90], dtype=np.float32)
 def _t(m: np.ndarray) -> np.ndarray:
     """``m.T`` as a contiguous array: numpy's matmul with a transposed view is ~50x slower."""
     return np.ascontiguousarray(m.T)
+
+
+def _rows(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """``a[idx]`` for an index array: ``np.take`` gathers rows several times faster."""
+    if a.ndim and a.strides[0] == 0 and len(a):  # one row broadcast (a camera's origins): no copy
+        return np.broadcast_to(a[0], (len(idx),) + a.shape[1:])
+    return np.take(a, idx, axis=0)
+
+
+def _put_rows(out: np.ndarray, idx: np.ndarray, x: np.ndarray) -> None:
+    """``out[idx] = x`` for rows of a C-contiguous ``out``, scattered as whole rows at once."""
+    row = np.dtype((np.void, out.dtype.itemsize * out.shape[1]))
+    out.view(row).reshape(-1)[idx] = np.ascontiguousarray(x, dtype=out.dtype).view(row).reshape(-1)
 
 
 @dataclass
@@ -187,11 +206,17 @@ class Renderer:
         self._f_color = cat(colors, (0, 3, 3), np.float32)
         # Most faces have one colour: shade those from a per-face table, interpolate the rest.
         self._f_albedo = self._f_color.mean(1)
+        self._f_albedo_rows = np.ascontiguousarray(self._f_albedo.T)
         self._f_vary = np.abs(self._f_color - self._f_albedo[:, None]).max(axis=(1, 2)) > 1e-6 if len(self._f_color) else np.zeros(0, bool)
         self._f_uv = cat(uvs, (0, 3, 2), np.float32)
+        self._f_uv_rows = np.ascontiguousarray(self._f_uv.reshape(-1, 6).T)
         self._f_tex = cat(tex, (0,), np.int64)
+        # One small gather per hit says which extra shading a face needs: 1 corner colours, 2 texture.
+        self._f_flags = (self._f_vary.astype(np.uint8) | (self._f_tex > 0).astype(np.uint8) << 1) if len(self._f_tex) else np.zeros(0, np.uint8)
         self._f_cls = cat(cls, (0,), np.int64)
         self._f_inst = cat(inst, (0,), np.int64)
+        self._f_cls_ext = np.append(self._f_cls, 0)
+        self._f_inst_ext = np.append(self._f_inst, 0)
         self._f_density = cat(density, (0,), np.float32)
 
     def _build_textures(self, size: int) -> None:
@@ -213,6 +238,7 @@ class Renderer:
         self._mip_sizes = np.array([lv.shape[1] for lv in levels], dtype=np.int64)
         self._mip_offsets = np.cumsum([0] + [lv.shape[0] * lv.shape[1] * lv.shape[2] for lv in levels[:-1]]).astype(np.int64)
         self._mip_flat = np.ascontiguousarray(np.concatenate([lv.reshape(-1, 3) for lv in levels]), dtype=np.float32)
+        self._mip_rows = np.ascontiguousarray(self._mip_flat.T)  # [3, texels]: channel rows for the shader
 
     # -- ray queries ----------------------------------------------------------------------------
 
@@ -238,20 +264,37 @@ class Renderer:
         """
         o = np.ascontiguousarray(o, dtype=np.float64)
         d = np.ascontiguousarray(d, dtype=np.float64)
-        tri, t, b1, b2 = self._static.first(o, d)
+        return self._trace(o, d, None, None, time, grid, _poses, _counts, _tiles)
+
+    def _trace(self, o, d, d32, eye, time, grid, poses, counts, tiles) -> Hits:
+        """:meth:`cast` with the float32 directions ``d32`` already made (or None) and, when all
+        rays start at one point ``eye [3]``, that point: then ``o`` is only read through it."""
+        n = len(d)
+        if d32 is None:
+            d32 = d.astype(np.float32)
+        if self._static.compiled:
+            o32 = self._static.origin_f32(eye, n) if eye is not None else (o - self._static._centre).astype(np.float32)
+            tri, t, b1, b2 = self._static.first_f32(o32, d32)
+        else:
+            tri, t, b1, b2 = self._static.first(o if eye is None else np.broadcast_to(eye, d.shape), d)
+        face = tri
         obj = np.where(tri >= 0, -1, -2)
-        face = tri.copy()
-        if not self._slots or len(o) == 0:
+        if not self._slots or n == 0:
             return Hits(t, face, b1, b2, obj)
-        poses, inv, protos, centres, radii = _poses or self._object_poses(time)
-        for k, sel in self._reach(o[0], d, centres, radii, grid, _tiles):
+        poses, inv, protos, centres, radii = poses or self._object_poses(time)
+        for k, sel in self._reach(o[0] if eye is None else eye, d, centres, radii, grid, tiles):
             iv = inv[k]
-            lo = o[sel] @ _t(iv[:3, :3]) + iv[:3, 3]
-            ld = d[sel] @ _t(iv[:3, :3])
-            ktri, kt, kb1, kb2 = protos[k].bvh.first(lo, ld)
+            rot = _t(iv[:3, :3])
+            bvh = protos[k].bvh
+            ld = _rows(d, sel) @ rot
+            if bvh.compiled and eye is not None:
+                ktri, kt, kb1, kb2 = bvh.first_f32(bvh.origin_f32(eye[None] @ rot + iv[:3, 3], len(sel)), ld.astype(np.float32))
+            else:
+                lo = (_rows(o, sel) if eye is None else np.broadcast_to(eye, ld.shape)) @ rot + iv[:3, 3]
+                ktri, kt, kb1, kb2 = bvh.first(lo, ld)
             got = ktri >= 0
-            if _counts is not None:
-                _counts[k] = _counts.get(k, 0) + int(got.sum())
+            if counts is not None:
+                counts[k] = counts.get(k, 0) + int(np.count_nonzero(got))
             win = got & (kt < t[sel])
             idx = sel[win]
             t[idx], b1[idx], b2[idx] = kt[win], kb1[win], kb2[win]
@@ -263,7 +306,7 @@ class Renderer:
         """Tiles of a ray grid: ``(ray indices [T, P], unit mean direction [T, 3], half-angle [T])``."""
         tiles = self._tile_index(grid)
         dpad = np.concatenate([d, np.zeros((1, 3))])
-        members = dpad[tiles]  # [T, P, 3]; padding rows are zero
+        members = _rows(dpad, tiles)  # [T, P, 3]; padding rows are zero
         mean = members.sum(1)
         mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)
         dots = np.einsum("tpi,ti->tp", members, mean)
@@ -296,7 +339,7 @@ class Renderer:
             sel = tiles[ts].reshape(-1)
             sel = sel[sel < len(d)]
             if not inside[row]:
-                sel = sel[d[sel] @ axis[row] >= np.cos(half[row]) - 1e-4]
+                sel = sel[_rows(d, sel) @ axis[row] >= np.cos(half[row]) - 1e-4]
             if len(sel):
                 out.append((k, sel))
         return out
@@ -338,9 +381,13 @@ class Renderer:
         reach = (axis.astype(np.float32) @ _t(d.astype(np.float32))) >= cos_half.astype(np.float32)[:, None]
         return near, reach
 
-    def _count_things(self, o: np.ndarray, d: np.ndarray, inst: np.ndarray, counts: dict[int, int], grid=None, tiles=None) -> None:
-        """Add, for each static labelled object seen by these rays, the pixels it would cover alone."""
-        seen = [self._thing_index[i] for i in np.unique(inst[inst > 0]).tolist() if i in self._thing_index]
+    def _count_things(self, o: np.ndarray, d: np.ndarray, inst: np.ndarray, counts: dict[int, int], grid=None, tiles=None, seen_ids=None) -> None:
+        """Add, for each static labelled object seen by these rays, the pixels it would cover alone.
+
+        ``seen_ids``: the sorted positive ids in ``inst``, when the caller has them."""
+        if seen_ids is None:
+            seen_ids = self._instance_counts(inst)[0]
+        seen = [self._thing_index[i] for i in seen_ids.tolist() if i in self._thing_index]
         if not seen:
             return
         sph = self._thing_sphere[seen]
@@ -351,21 +398,36 @@ class Renderer:
             own = inst[sel] == i
             rest = sel[~own]
             stride = max(1, len(rest) // 1024)
-            hit = self._thing_bvh[seen[j]].occluded(o[rest[::stride]], d[rest[::stride]])
+            some = rest[::stride]
+            hit = self._thing_bvh[seen[j]].occluded(_rows(o, some), _rows(d, some))
             counts[i] = counts.get(i, 0) + int(own.sum()) + stride * int(hit.sum())
+
+    def _sun_basis(self, s: np.ndarray) -> np.ndarray:
+        """``[3, 3]`` float32 columns: two axes of the plane perpendicular to ``s``, then ``s``."""
+        key = ("sun_basis", tuple(np.asarray(s, dtype=np.float64).tolist()))
+        if key not in self._ray_cache:
+            # Parallel rays: compare positions in the plane perpendicular to the sun.
+            e1 = np.cross(s, [0.0, 0.0, 1.0] if abs(s[2]) < 0.9 else [1.0, 0.0, 0.0])
+            e1 /= np.linalg.norm(e1)
+            e2 = np.cross(s, e1)
+            self._ray_cache[key] = np.stack([e1, e2, s], 1).astype(np.float32)
+        return self._ray_cache[key]
 
     def _occluded(self, p: np.ndarray, s: np.ndarray, poses) -> np.ndarray:
         """Shadow test: does the ray from each point ``p [M, 3]`` towards the sun ``s`` hit anything?"""
-        sd = np.broadcast_to(s, p.shape)
-        occ = self._static.occluded(p, sd)
+        if self._static.compiled:
+            sd = np.empty(p.shape, np.float32)
+            sd[:] = s.astype(np.float32)
+            o32 = np.empty(p.shape, np.float32)
+            for c in range(3):  # column by column: numpy is slow on a trailing axis of 3
+                o32[:, c] = p[:, c] - self._static._centre[c]
+            occ = self._static.occluded_f32(o32, sd)
+        else:
+            occ = self._static.occluded(p, np.broadcast_to(s, p.shape))
         if not self._slots or len(p) == 0:
             return occ
         _, inv, protos, centres, radii = poses
-        # Parallel rays: compare positions in the plane perpendicular to the sun.
-        e1 = np.cross(s, [0.0, 0.0, 1.0] if abs(s[2]) < 0.9 else [1.0, 0.0, 0.0])
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(s, e1)
-        basis = np.stack([e1, e2, s], 1).astype(np.float32)
+        basis = self._sun_basis(s)
         pp = p.astype(np.float32) @ basis
         cc = centres.astype(np.float32) @ basis
         # Points bucketed along one plane axis (a radix sort of small ints, far cheaper than a
@@ -375,22 +437,21 @@ class Renderer:
         buckets = ((pp[:, 0] - x0) / width).astype(np.int16)
         order = np.argsort(buckets, kind="stable")
         xs = buckets[order]
-        for k in range(len(self._slots)):
-            r = np.float32(radii[k])
-            c = cc[k]
-            lo_b, hi_b = np.floor((c[0] - r - x0) / width), np.floor((c[0] + r - x0) / width)
-            if hi_b < 0 or lo_b > 32767:
-                continue
-            a, b = np.searchsorted(xs, max(lo_b, 0)), np.searchsorted(xs, min(hi_b, 32767), side="right")
-            if a >= b:
-                continue
-            sel = order[a:b]
-            q = pp[sel]
+        # Which buckets each object's disk covers, for all objects at once; most see no point.
+        r32 = radii.astype(np.float32)
+        lo_b = np.floor((cc[:, 0] - r32 - x0) / width)
+        hi_b = np.floor((cc[:, 0] + r32 - x0) / width)
+        first = np.searchsorted(xs, np.maximum(lo_b, 0))
+        last = np.searchsorted(xs, np.minimum(hi_b, 32767), side="right")
+        for k in np.flatnonzero((hi_b >= 0) & (lo_b <= 32767) & (first < last)).tolist():
+            r, c = r32[k], cc[k]
+            sel = order[first[k]:last[k]]
+            q = _rows(pp, sel)
             sel = sel[((q[:, 0] - c[0]) ** 2 + (q[:, 1] - c[1]) ** 2 <= r * r) & (q[:, 2] <= c[2] + r) & ~occ[sel]]
             if len(sel) == 0:
                 continue
             iv = inv[k]
-            lo_ = p[sel] @ _t(iv[:3, :3]) + iv[:3, 3]
+            lo_ = _rows(p, sel) @ _t(iv[:3, :3]) + iv[:3, 3]
             ld = np.broadcast_to(iv[:3, :3] @ s, lo_.shape)
             occ[sel] |= protos[k].bvh.occluded(lo_, np.ascontiguousarray(ld))
         return occ
@@ -440,12 +501,16 @@ class Renderer:
         poses = self._object_poses(time) if self._slots else None
         counts: dict[int, int] = {}
         things: dict[int, int] = {}
+        visible: dict[int, int] = {}
         outs = []
         for cam in rig.cameras:
             rays_cam, step, valid = self.camera_rays(cam)
             w_T_c = world_T_ego @ np.asarray(cam.sensor_to_ego, dtype=np.float64)
             d = rays_cam @ _t(w_T_c[:3, :3])
-            o = np.broadcast_to(w_T_c[:3, 3], d.shape)
+            # float32 directions once per camera: Embree, shading and the movers all read them.
+            d32 = d.astype(np.float32)
+            eye = np.ascontiguousarray(w_T_c[:3, 3])
+            o = np.broadcast_to(eye, d.shape)
             grid = (cam.height, cam.width)
             tiles = None
             if valid.all():
@@ -455,26 +520,27 @@ class Renderer:
                     self._ray_cache[key] = self._tiles(rays_cam, grid)
                 index, mean_cam, half = self._ray_cache[key]
                 tiles = (index, mean_cam @ _t(w_T_c[:3, :3]), half)
-                hits = self.cast(o, d, time, grid=grid, _poses=poses, _counts=counts, _tiles=tiles)
+                hits = self._trace(o, d, d32, eye, time, grid, poses, counts, tiles)
             else:
-                sub = self.cast(o[valid], d[valid], time, _poses=poses, _counts=counts)
+                dv = d[valid]
+                sub = self._trace(np.broadcast_to(eye, dv.shape), dv, d32[valid], eye, time, None, poses, counts, None)
                 hits = Hits(np.full(len(d), np.inf), np.full(len(d), -1), np.zeros(len(d)), np.zeros(len(d)), np.full(len(d), -2))
                 for name in ("t", "face", "b1", "b2", "obj"):
                     getattr(hits, name)[valid] = getattr(sub, name)
-            rgb = self.shade(hits, o, d, step, poses)
-            rgb[~valid] = 0.0
+            hit_idx = np.flatnonzero(hits.face >= 0)
+            rgb = self._shade(hits, hit_idx, eye, d, d32, step, poses)
+            if not valid.all():
+                rgb[:, ~valid] = 0.0
             depth = np.zeros(len(d), np.float32)
             # z along the optical axis; a fisheye ray at or past 90 degrees has none (0).
-            depth[hits.hit] = np.maximum(hits.t[hits.hit] * rays_cam[hits.hit, 2], 0.0)
+            depth[hit_idx] = np.maximum(hits.t[hit_idx] * np.take(rays_cam[:, 2], hit_idx), 0.0)
             sem, inst = self.labels(hits)
-            self._count_things(o, d, inst, things, grid, tiles)
             h, w = cam.height, cam.width
-            outs.append((rgb.reshape(h, w, 3).transpose(2, 0, 1), depth.reshape(h, w), sem.reshape(h, w), inst.reshape(h, w)))
-        visible: dict[int, int] = {}
-        for _, _, _, inst in outs:
-            ids, n = np.unique(inst[inst > 0], return_counts=True)
-            for i, c in zip(ids.tolist(), n.tolist()):
+            ids, n_px = self._instance_counts(inst)
+            for i, c in zip(ids.tolist(), n_px.tolist()):
                 visible[i] = visible.get(i, 0) + c
+            self._count_things(o, d, inst, things, grid, tiles, seen_ids=ids)
+            outs.append((rgb.reshape(3, h, w), depth.reshape(h, w), sem.reshape(h, w), inst.reshape(h, w)))
         unoccluded: dict[int, int] = dict(things)
         for k, c in counts.items():
             i = int(self._slots[k].instance)
@@ -493,84 +559,121 @@ class Renderer:
 
     def labels(self, hits: Hits) -> tuple[np.ndarray, np.ndarray]:
         """Semantic class id and instance id per ray, ``[N]`` int64 each (0 for a miss)."""
-        f = np.where(hits.hit, hits.face, 0)
-        static = hits.obj == -1
-        slot = np.where(hits.obj >= 0, hits.obj, -1)
-        cls = np.where(static, self._f_cls[f] if len(self._f_cls) else 0, self._slot_cls[slot])
-        inst = np.where(static, self._f_inst[f] if len(self._f_inst) else 0, self._slot_inst[slot])
-        cls = np.where(hits.hit, cls, 0)
-        inst = np.where(hits.hit, inst, 0)
-        return cls.astype(np.int64), inst.astype(np.int64)
+        # The tables end in a 0 entry, which a miss's face -1 reads; moving objects' faces hold
+        # 0 too and take their object's labels instead.
+        cls = self._f_cls_ext[hits.face]
+        inst = self._f_inst_ext[hits.face]
+        moving = np.flatnonzero(hits.obj >= 0)
+        if len(moving):
+            slot = hits.obj[moving]
+            cls[moving] = self._slot_cls[slot]
+            inst[moving] = self._slot_inst[slot]
+        return cls, inst
+
+    @staticmethod
+    def _instance_counts(inst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Sorted positive instance ids in ``inst`` and their pixel counts."""
+        if len(inst) == 0 or (top := int(inst.max())) <= 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        if top > 1 << 20 or int(inst.min()) < 0:  # ids too sparse (or odd) for a bincount
+            return np.unique(inst[inst > 0], return_counts=True)
+        n = np.bincount(inst)
+        ids = np.flatnonzero(n[1:]) + 1
+        return ids, n[ids]
 
     def shade(self, hits: Hits, o: np.ndarray, d: np.ndarray, pixel_angle: float, poses=None) -> np.ndarray:
         """Display RGB ``[N, 3]`` float32 in [0, 1] for rays ``o, d`` and their hits."""
+        d = np.asarray(d, dtype=np.float64)
+        rgb = self._shade(hits, np.flatnonzero(hits.face >= 0), np.asarray(o, dtype=np.float64), d, d.astype(np.float32), pixel_angle, poses)
+        return np.ascontiguousarray(rgb.T)
+
+    def _shade(self, hits: Hits, idx: np.ndarray, o: np.ndarray, d: np.ndarray, d32: np.ndarray, pixel_angle: float, poses) -> np.ndarray:
+        """:meth:`shade` given the hit rays ``idx``, float32 directions ``d32`` and origins ``o``
+        (``[N, 3]``, or ``[3]`` when all rays share one). Returns RGB channels first, ``[3, N]``:
+        the per-channel passes then run over long rows (numpy is slow on a trailing axis of 3),
+        and images want that layout anyway."""
         n = len(d)
-        out = np.empty((n, 3), np.float32)
-        miss = np.nonzero(~hits.hit)[0]
-        if len(miss):
-            sky = np.sqrt(np.clip(d[miss, 2], 0, 1)).astype(np.float32)[:, None]
-            out[miss] = _SKY_HORIZON + (_SKY_ZENITH - _SKY_HORIZON) * sky
-        idx = np.nonzero(hits.hit)[0]
+        out = np.empty((3, n), np.float32)
+        if len(idx) < n:
+            miss = np.ones(n, bool)
+            miss[idx] = False
+            miss = np.flatnonzero(miss)
+            sky = np.sqrt(np.clip(d[:, 2][miss], 0, 1)).astype(np.float32)
+            for c in range(3):
+                out[c, miss] = _SKY_HORIZON[c] + (_SKY_ZENITH[c] - _SKY_HORIZON[c]) * sky
         if len(idx) == 0:
             return out
         f = hits.face[idx]
-        t = hits.t[idx].astype(np.float32)
-        b1 = hits.b1[idx].astype(np.float32)
-        b2 = hits.b2[idx].astype(np.float32)
-        albedo = self._f_albedo[f]
-        vary = np.nonzero(self._f_vary[f])[0]
+        t = hits.t[idx].astype(np.float32, copy=False)
+        b1 = hits.b1[idx].astype(np.float32, copy=False)
+        b2 = hits.b2[idx].astype(np.float32, copy=False)
+        albedo = np.take(self._f_albedo_rows, f, axis=1)  # [3, M]
+        flags = self._f_flags[f]
+        vary = np.flatnonzero(flags & 1)
         if len(vary):
-            col = self._f_color[f[vary]]
+            col = _rows(self._f_color, f[vary])
             w1, w2 = b1[vary, None], b2[vary, None]
-            albedo[vary] = (1 - w1 - w2) * col[:, 0] + w1 * col[:, 1] + w2 * col[:, 2]
-        tex = self._f_tex[f]
-        textured = np.nonzero(tex)[0]
+            albedo[:, vary] = ((1 - w1 - w2) * col[:, 0] + w1 * col[:, 1] + w2 * col[:, 2]).T
+        textured = np.flatnonzero(flags & 2)
         if len(textured):
-            albedo[textured] *= self._sample(f[textured], tex[textured], b1[textured], b2[textured], t[textured], pixel_angle)
-        normal = self._f_normal[f]
+            ft = f[textured]
+            albedo[:, textured] *= self._sample(ft, self._f_tex[ft], b1[textured], b2[textured], t[textured], pixel_angle)
+        normal = _rows(self._f_normal, f)
         slot = hits.obj[idx]
-        moving = np.nonzero(slot >= 0)[0]
+        moving = np.flatnonzero(slot >= 0)
         if len(moving) and poses is not None:
             # Local normals of moving objects into the world, one rotation per object.
             order = moving[np.argsort(slot[moving], kind="stable")]
             ks, starts = np.unique(slot[order], return_index=True)
             for k, a, b in zip(ks, starts, list(starts[1:]) + [len(order)]):
                 rows = order[a:b]
-                normal[rows] = normal[rows] @ _t(poses[0][k][:3, :3]).astype(np.float32)
-        dd = d[idx].astype(np.float32)
-        flip = np.einsum("ij,ij->i", normal, dd) > 0
-        normal[flip] *= -1
+                _put_rows(normal, rows, _rows(normal, rows) @ _t(poses[0][k][:3, :3]).astype(np.float32))
+        dd = _rows(d32, idx)
+        # Face the normal towards the camera: an exact sign flip, column by column.
+        sign = np.where(np.einsum("ij,ij->i", normal, dd) > 0, np.float32(-1), np.float32(1))
+        for c in range(3):
+            normal[:, c] *= sign
         s = self.scene.sun.astype(np.float32)
         cos_sun = np.maximum(normal @ s, 0)
         direct = cos_sun > 0
         if self.shadows:
-            lit_idx = np.nonzero(direct)[0]
+            lit_idx = np.flatnonzero(direct)
             if len(lit_idx):
-                tl = t[lit_idx, None].astype(np.float64)
-                p = o[idx[lit_idx]] + d[idx[lit_idx]] * tl + normal[lit_idx] * (2e-3 + 2e-4 * tl)
+                # Start just off the surface, column by column (numpy is slow on a trailing 3).
+                tl = t[lit_idx].astype(np.float64)
+                rows = idx[lit_idx]
+                lift = 2e-3 + 2e-4 * tl
+                p = np.empty((len(rows), 3))
+                for c in range(3):
+                    start = np.take(o[:, c], rows) if o.ndim == 2 else o[c]
+                    p[:, c] = start + np.take(d[:, c], rows) * tl + np.take(normal[:, c], lit_idx) * lift
                 occ = self._occluded(p, self.scene.sun, poses)
                 direct[lit_idx[occ]] = False
-        light = _SKY_AMBIENT * (0.75 + 0.25 * normal[:, 2:3]) + np.where(direct, cos_sun, 0)[:, None] * _SUN
-        # Display transform: gamma 2 (a square root) is close to sRGB and far cheaper than a power.
-        colour = np.sqrt(np.clip(albedo * light, 0, 1))
-        fog = np.exp(t / np.float32(-450.0))[:, None]
-        out[idx] = colour * fog + _HAZE * (1 - fog)
+        ambient = 0.75 + 0.25 * normal[:, 2]
+        sun = np.where(direct, cos_sun, 0)
+        fog = np.exp(t / np.float32(-450.0))
+        haze = 1 - fog
+        for c in range(3):
+            light = _SKY_AMBIENT[c] * ambient + sun * _SUN[c]
+            # Display transform: gamma 2 (a square root) is close to sRGB and far cheaper than a power.
+            out[c, idx] = np.sqrt(np.clip(albedo[c] * light, 0, 1)) * fog + _HAZE[c] * haze
         return out
 
     def _sample(self, f, tex, b1, b2, t, pixel_angle) -> np.ndarray:
-        """Nearest-texel lookup at the mip level matching each pixel's footprint."""
-        uvc = self._f_uv[f]
-        w1, w2 = b1[:, None], b2[:, None]
-        uv = (1 - w1 - w2) * uvc[:, 0] + w1 * uvc[:, 1] + w2 * uvc[:, 2]
+        """Nearest-texel lookup at the mip level matching each pixel's footprint, ``[3, M]`` (channel rows)."""
+        # Corner uvs as six rows (u0 v0 u1 v1 u2 v2): per-channel passes over long rows.
+        uvc = np.take(self._f_uv_rows, f, axis=1)
+        w0 = 1 - b1 - b2
+        u = w0 * uvc[0] + b1 * uvc[2] + b2 * uvc[4]
+        v = -(w0 * uvc[1] + b1 * uvc[3] + b2 * uvc[5])  # rows run down, v runs up
         texels = t * pixel_angle * self._f_density[f] * self._tex_size
         level = np.clip(np.log2(np.maximum(texels, 1e-9)), 0, len(self._mip_sizes) - 1).astype(np.int64)
         size = self._mip_sizes[level]
         fsize = size.astype(np.float32)
-        u, v = uv[:, 0], -uv[:, 1]  # rows run down, v runs up
         x = np.minimum(((u - np.floor(u)) * fsize).astype(np.int64), size - 1)
         y = np.minimum(((v - np.floor(v)) * fsize).astype(np.int64), size - 1)
         # One gather from all levels of all textures stored flat: offset + (tex * size + y) * size + x.
-        return self._mip_flat[self._mip_offsets[level] + (tex * size + y) * size + x]
+        return np.take(self._mip_rows, self._mip_offsets[level] + (tex * size + y) * size + x, axis=1)
 
     @property
     def num_static_faces(self) -> int:
