@@ -10,7 +10,7 @@ from typing import Sequence
 from vrkit.errors import VrkitError
 
 # Sub-command modules in vrkit.cli; each defines add_parser(subparsers) and run(args) -> int.
-COMMANDS = ("rig", "plugins", "run", "render", "export")
+COMMANDS = ("rig", "plugins", "run", "render", "export", "nvs_eval")
 
 
 def build_parser() -> argparse.ArgumentParser:
