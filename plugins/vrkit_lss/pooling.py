@@ -1,0 +1,261 @@
+"""Lift-splat pooling with a frustum-to-cell index cached per calibration.
+
+LSS lifts every feature-map pixel to ``D`` depth hypotheses, maps those points into the ego frame
+and sums the features that fall into each BEV pillar. Which point lands in which pillar depends
+only on the calibration, the image size and the grid, never on the image content, so
+:class:`FrustumPooler` computes that assignment once per calibration, already sorted by cell, and
+then pools every batch without any sort: one row gather and one segment sum
+(``torch.segment_reduce``) into the occupied cells, with a hand-written backward that is a
+gather too. A single ``index_add_`` (:func:`splat`) gives the same result; it is kept as the
+plain reference and as ``method="index_add"``, but on CPUs its per-element scatter is several
+times slower than the segment sum (see ``benchmarks/bench_lss_pooling.py``).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import torch
+
+from vrkit.errors import ConfigError
+
+from vrkit.data.bev import BEVGrid
+
+__all__ = ["depth_values", "frustum_points", "cell_assignment", "splat", "PoolingPlan", "pillar_sum", "FrustumPooler"]
+
+
+def depth_values(d_min: float, d_max: float, step: float) -> torch.Tensor:
+    """The depth hypotheses ``d_k = d_min + k * step`` for ``k < (d_max - d_min) / step``, ``[D]`` float64.
+
+    Example:
+        >>> depth_values(4.0, 45.0, 1.0).shape   # LSS's 41 bins, 4 ... 44 m
+        torch.Size([41])
+    """
+    n = int(round((d_max - d_min) / step))
+    return d_min + step * torch.arange(n, dtype=torch.float64)
+
+
+def frustum_points(
+    intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], stride: int, depths: torch.Tensor
+) -> torch.Tensor:
+    """Ego-frame points of every (depth, feature pixel) of every camera.
+
+    Args:
+        intrinsics: ``[..., 3, 3]`` pinhole matrices of the input images (any invertible 3x3, so
+            resizes, crops and in-plane rotations folded into them are honoured).
+        extrinsics: ``[..., 4, 4]`` ``sensor_to_ego``.
+        image_size: ``(W, H)`` of the input images.
+        stride: the feature map's downsampling factor; ``W`` and ``H`` are multiples of it.
+        depths: ``[D]`` depths along the optical axis (metres).
+
+    Returns:
+        ``[..., D, H / stride, W / stride, 3]`` points in the ego frame, in ``intrinsics``' dtype.
+
+    Convention:
+        Pixel centres are at integer coordinates (OpenCV). Feature cell ``(r, c)`` covers pixels
+        ``[c * stride, (c + 1) * stride)`` and stands for the pixel at its centre,
+        ``u = c * stride + (stride - 1) / 2`` (likewise ``v``). A point at depth ``d`` is
+        ``E @ (d * K^-1 [u, v, 1])``: ``d`` is the camera-frame z, as in LSS.
+    """
+    w, h = image_size[0] // stride, image_size[1] // stride
+    dev, dt = intrinsics.device, intrinsics.dtype
+    u = torch.arange(w, device=dev, dtype=dt) * stride + (stride - 1) / 2
+    v = torch.arange(h, device=dev, dtype=dt) * stride + (stride - 1) / 2
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    pix = torch.stack([uu, vv, torch.ones_like(uu)], -1)  # [h, w, 3]
+    rays = torch.einsum("...ij,hwj->...hwi", torch.linalg.inv(intrinsics), pix)  # [..., h, w, 3]
+    d = depths.to(device=dev, dtype=dt)
+    cam = rays[..., None, :, :, :] * d[:, None, None, None]  # [..., D, h, w, 3]
+    R, t = extrinsics[..., :3, :3], extrinsics[..., :3, 3]
+    return torch.einsum("...ij,...dhwj->...dhwi", R, cam) + t[..., None, None, None, :]
+
+
+def cell_assignment(points: torch.Tensor, grid: BEVGrid, z_range: tuple[float, float]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which points fall on the grid, and into which cell.
+
+    Args:
+        points: ``[P, 3]`` ego-frame points.
+        grid: the BEV grid; cells follow its ``[X, Y]`` convention.
+        z_range: ``(z_min, z_max)``: points outside this height band are dropped (LSS: -10, 10).
+
+    Returns:
+        ``(point_index [K], cell_index [K])``, long: point ``point_index[k]`` lies in flat cell
+        ``cell_index[k] = i * Y + j``. Sorted by cell, which keeps the scatter's writes local.
+    """
+    _, _, ny = grid.shape
+    i, j, inside = grid.cell_index(points[:, :2])
+    inside &= (points[:, 2] >= z_range[0]) & (points[:, 2] < z_range[1])
+    point_index = torch.nonzero(inside).reshape(-1)
+    cell = (i * ny + j)[point_index]
+    order = torch.argsort(cell, stable=True)
+    return point_index[order], cell[order]
+
+
+def splat(features: torch.Tensor, point_index: torch.Tensor, cell_index: torch.Tensor, num_cells: int) -> torch.Tensor:
+    """Sum the rows ``features[point_index]`` into cells ``cell_index``: ``[P, C] -> [num_cells, C]``.
+
+    One gather and one ``index_add_``: differentiable with respect to ``features``, any device.
+    """
+    out = features.new_zeros(num_cells, features.shape[-1])
+    return out.index_add_(0, cell_index, features.index_select(0, point_index))
+
+
+@dataclass(frozen=True)
+class PoolingPlan:
+    """A batch's frustum-to-cell assignment, sorted by cell, ready for :func:`pillar_sum`.
+
+    Attributes:
+        point_index: ``[K]`` rows of the flattened ``[B * P, C]`` features that land on the grid,
+            sorted by (sample, cell).
+        counts: ``[U]`` how many of them fall in each occupied cell.
+        segment_of_point: ``[K]`` the occupied cell (0 .. U-1) of each of them.
+        cell_batch, cell_index: ``[U]`` sample and flat cell ``i * Y + j`` of each occupied cell.
+        rows, batch, cells: ``B * P``, ``B`` and ``X * Y``.
+    """
+
+    point_index: torch.Tensor
+    counts: torch.Tensor
+    segment_of_point: torch.Tensor
+    cell_batch: torch.Tensor
+    cell_index: torch.Tensor
+    rows: int
+    batch: int
+    cells: int
+
+    @classmethod
+    def build(cls, point_index: torch.Tensor, batch_cell: torch.Tensor, rows: int, batch: int, cells: int) -> "PoolingPlan":
+        """From rows and their flat ``sample * cells + cell`` indices, sorted by the latter."""
+        occupied, counts = torch.unique_consecutive(batch_cell, return_counts=True)
+        segment = torch.repeat_interleave(torch.arange(len(occupied), device=counts.device), counts)
+        return cls(point_index, counts, segment, occupied // cells, occupied % cells, rows, batch, cells)
+
+
+class _PillarSum(torch.autograd.Function):
+    """Sum of feature rows per occupied cell, written into a dense ``[B, C, X * Y]`` tensor."""
+
+    @staticmethod
+    def forward(ctx, features: torch.Tensor, plan: PoolingPlan) -> torch.Tensor:
+        out = features.new_zeros(plan.batch, features.shape[1], plan.cells)
+        if plan.counts.numel():  # otherwise no point is on the grid and the sums stay zero
+            rows = features.index_select(0, plan.point_index)  # sorted by cell
+            sums = torch.segment_reduce(rows, "sum", lengths=plan.counts, axis=0)  # [U, C]
+            out[plan.cell_batch, :, plan.cell_index] = sums
+        ctx.plan = plan
+        ctx.shape = features.shape
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        plan = ctx.plan
+        out = grad.new_zeros(ctx.shape)
+        if plan.counts.numel():
+            per_cell = grad[plan.cell_batch, :, plan.cell_index]  # [U, C]
+            per_point = per_cell.index_select(0, plan.segment_of_point)  # [K, C]
+            out.index_copy_(0, plan.point_index, per_point)  # rows are unique: a copy, not an add
+        return out, None
+
+
+def pillar_sum(features: torch.Tensor, plan: PoolingPlan) -> torch.Tensor:
+    """Sum feature rows ``[B * P, C]`` into their cells: ``[B, C, X * Y]`` (differentiable, any device)."""
+    return _PillarSum.apply(features, plan)
+
+
+class FrustumPooler:
+    """Pools frustum features into BEV cells, caching the assignment per calibration.
+
+    Args:
+        grid: the BEV grid.
+        depths: ``[D]`` depth hypotheses (metres).
+        stride: feature-map stride.
+        z_range: the height band kept (metres).
+        cache_size: calibrations remembered (least recently used are forgotten).
+        method: ``"segment"`` (default: gather + segment sum) or ``"index_add"`` (one
+            ``index_add_``); both give the same sums.
+
+    Shapes:
+        - features: ``[B, N, D, h, w, C]``
+        - intrinsics ``[B, N, 3, 3]``, extrinsics ``[B, N, 4, 4]``
+        - returns ``[B, C, X, Y]``
+
+    The cache key of a sample is the bytes of its intrinsics and extrinsics plus the image size,
+    so a rig seen again (every batch of a fixed rig) costs one dictionary look-up. Geometry is
+    computed in float64 on the CPU: it is tiny next to the features, and exact cell boundaries
+    must not depend on the features' precision or device.
+    """
+
+    def __init__(self, grid: BEVGrid, depths: torch.Tensor, stride: int, z_range: tuple[float, float] = (-10.0, 10.0), cache_size: int = 256, method: str = "segment"):
+        if method not in ("segment", "index_add"):
+            raise ConfigError(f"pooling method must be 'segment' or 'index_add', got {method!r}", key="model.pooling")
+        self.grid, self.stride, self.z_range = grid, int(stride), (float(z_range[0]), float(z_range[1]))
+        self.depths = depths.to(torch.float64)
+        self.cache_size, self.method = cache_size, method
+        self._cache: OrderedDict[tuple, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
+        self._plans: OrderedDict[tuple, PoolingPlan] = OrderedDict()
+        self.hits = self.misses = 0
+
+    def clear(self) -> None:
+        """Forget every cached assignment."""
+        self._cache.clear()
+        self._plans.clear()
+
+    def sample_index(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(point_index, cell_index)`` for one sample's cameras (``[N, 3, 3]``, ``[N, 4, 4]``)."""
+        K = intrinsics.detach().to("cpu", torch.float64)
+        E = extrinsics.detach().to("cpu", torch.float64)
+        key = self._key(K, E, image_size, device)
+        hit = self._cache.get(key)
+        if hit is not None:
+            self._cache.move_to_end(key)
+            self.hits += 1
+            return hit
+        self.misses += 1
+        points = frustum_points(K, E, image_size, self.stride, self.depths).reshape(-1, 3)
+        point_index, cell_index = cell_assignment(points, self.grid, self.z_range)
+        value = (point_index.to(device), cell_index.to(device))
+        self._cache[key] = value
+        if len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+        return value
+
+    @staticmethod
+    def _key(K: torch.Tensor, E: torch.Tensor, image_size: tuple[int, int], device: torch.device) -> tuple:
+        return (K.numpy().tobytes(), E.numpy().tobytes(), tuple(image_size), str(device))
+
+    def plan(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], points_per_sample: int) -> PoolingPlan:
+        """The :class:`PoolingPlan` of a batch (cached per batch of calibrations)."""
+        K = intrinsics.detach().to("cpu", torch.float64)
+        E = extrinsics.detach().to("cpu", torch.float64)
+        key = tuple(self._key(K[b], E[b], image_size, intrinsics.device) for b in range(K.shape[0]))
+        plan = self._plans.get(key)
+        if plan is not None:
+            self._plans.move_to_end(key)
+            self.hits += len(key)
+            return plan
+        src, dst = self.batch_index(intrinsics, extrinsics, image_size, points_per_sample)
+        _, nx, ny = self.grid.shape
+        plan = PoolingPlan.build(src, dst, intrinsics.shape[0] * points_per_sample, intrinsics.shape[0], nx * ny)
+        self._plans[key] = plan
+        if len(self._plans) > 8:  # batch plans are large; a handful covers a fixed rig and its augmentations' repeats
+            self._plans.popitem(last=False)
+        return plan
+
+    def batch_index(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], points_per_sample: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Indices into the flattened batch: rows of ``[B * P, C]`` and cells of ``[B * X * Y]``."""
+        _, nx, ny = self.grid.shape
+        src, dst = [], []
+        for b in range(intrinsics.shape[0]):
+            p, c = self.sample_index(intrinsics[b], extrinsics[b], image_size, intrinsics.device)
+            src.append(p + b * points_per_sample)
+            dst.append(c + b * nx * ny)
+        return torch.cat(src), torch.cat(dst)
+
+    def __call__(self, features: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+        b, n, d, h, w, c = features.shape
+        _, nx, ny = self.grid.shape
+        if self.method == "index_add":
+            src, dst = self.batch_index(intrinsics, extrinsics, image_size, n * d * h * w)
+            pooled = splat(features.reshape(-1, c), src, dst, b * nx * ny)
+            return pooled.reshape(b, nx, ny, c).permute(0, 3, 1, 2)
+        plan = self.plan(intrinsics, extrinsics, image_size, n * d * h * w)
+        return pillar_sum(features.reshape(-1, c), plan).reshape(b, c, nx, ny)

@@ -1,0 +1,17 @@
+"""Network pieces shared by vrkit's BEV model plugins: backbones by name and small blocks."""
+
+from vrkit.nn.backbones import BACKBONES, Backbone, EfficientNetBackbone, ResNetBackbone, build_backbone, load_weights
+from vrkit.nn.blocks import BasicBlock, ConvNormAct, MBConv, UpBlock
+
+__all__ = [
+    "BACKBONES",
+    "Backbone",
+    "ResNetBackbone",
+    "EfficientNetBackbone",
+    "build_backbone",
+    "load_weights",
+    "BasicBlock",
+    "ConvNormAct",
+    "MBConv",
+    "UpBlock",
+]

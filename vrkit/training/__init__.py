@@ -1,0 +1,23 @@
+"""Training and evaluation of BEV models: the Lightning task, the data module, augmentations, losses."""
+
+from vrkit.training.augment import ExtrinsicAugmentation, ImageAugmentation, mirror_boxes, resize_crop_matrix, warp_images
+from vrkit.training.datamodule import BEVDataModule, BEVFrameDataset, frame_calibration, visibility_map
+from vrkit.training.losses import bev_loss, sigmoid_focal_loss
+from vrkit.training.task import IGNORE_INDEX, BEVTask, NonFiniteLossError
+
+__all__ = [
+    "BEVTask",
+    "BEVDataModule",
+    "BEVFrameDataset",
+    "ImageAugmentation",
+    "ExtrinsicAugmentation",
+    "NonFiniteLossError",
+    "IGNORE_INDEX",
+    "bev_loss",
+    "sigmoid_focal_loss",
+    "frame_calibration",
+    "visibility_map",
+    "mirror_boxes",
+    "resize_crop_matrix",
+    "warp_images",
+]
