@@ -9,6 +9,7 @@ data:
     seed: 0                  # the towns and traffic; data does not depend on the top-level seed
     scenes: {train: 8, test: 4}
     frames_per_scene: 40     # at 10 Hz: 320 training and 160 test frames per rig
+    lidar: false             # BEV training never reads lidar, so it is not rendered
   train_split: train         # training towns
   test_split: test           # other towns, never seen in training
 

@@ -3,11 +3,14 @@
 #   vrkit run recipes/pitch_sweep.yaml            # run (outputs in runs/pitch_sweep)
 #   vrkit run recipes/pitch_sweep.yaml --plan     # show the stages only
 #
-# CPU-sized (base.yaml): one front camera at 176x96, 320 training and 160 test frames per rig, LSS
-# with 1000 steps of 16 frames for each source-rig model and 600 for each of the 8 oracles. At the
-# feasibility prototype's ~80 training samples/s on two cores that is about 23 minutes of training
-# for the 10 models; the runner's measurements decide the final sizes. Scale up with --set, e.g.
-# --set train.max_steps=5000, or on GPUs with --set trainer.accelerator=gpu --set trainer.devices=4.
+# CPU-sized for a two-core machine (base.yaml: one front camera at 176x96, 320 training and 160
+# test frames per rig from the procedural world). Five models of 800 steps of 8 frames each: the
+# source model, extrinsic augmentation, one multi-rig NVS model (homography) and oracles on two
+# targets. Measured on the shared development machine, LSS trains at about 1 s per step there,
+# so this is the most that fits; the oracles of the other targets are one --set away:
+#   --set 'experiments[4].targets=all'
+# Paper scale on GPUs: recipes/paper/pitch_sweep.yaml, or here e.g. --set train.max_steps=5000
+# --set trainer.accelerator=gpu --set trainer.devices=4.
 
 include: base.yaml
 name: pitch_sweep
@@ -18,16 +21,23 @@ rigs:
   sweeps:
     - {pitch: [-8, -4, -2, -1, 1, 2, 4, 8]}
 
+model:
+  name: lss
+  options: {bev_channels: 8}   # half the default BEV encoder width: cheaper per step on a CPU
+
+train:
+  batch_size: 8
+  max_steps: 800
+  lr: 3.0e-3                 # LSS from scratch: 1e-3 with cosine decay learned nothing in 450 steps,
+  schedule: onecycle         # 3e-3 one-cycle reached IoU 0.43 in 1000 (benchmarks/bench_bev_training.py)
+
+synthesizers:
+  homography: {name: homography, options: {}}   # plugins/vrkit_homography: exact for rotations
+
 experiments:
   - {kind: source}           # trained on the source rig, evaluated on it and on every target
   - {kind: source_star}      # the same model, given the source calibration with the target images
   - {kind: extrinsic_aug}    # random rotations of extrinsics and boxes within the targets' range (+-8 deg pitch)
-  - kind: oracle             # trained on each target rig's own renders: the upper bound
-    train: {max_steps: 600}
-  # Novel view synthesis with the `homography` synthesizer (plugins/vrkit_homography): one model
-  # per target and fraction, so it is left out of the CPU budget until the runner has measured it.
-  # Enable it by uncommenting this line and the `synthesizers` block below:
-  # - {kind: nvs, synthesizer: homography, fractions: [0.5], targets: [pitch-8, pitch-2, pitch+2, pitch+8]}
-
-# synthesizers:
-#   homography: {name: homography, options: {}}
+  # Half of the source training frames warped to targets drawn across the sweep; one model for all.
+  - {kind: nvs, synthesizer: homography, fractions: [0.5], multi_rig: true}
+  - {kind: oracle, targets: [pitch-4, pitch+4]}   # trained on those rigs' own renders: the upper bound

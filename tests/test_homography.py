@@ -8,6 +8,7 @@ import torch
 from vrkit.data import Boxes3D, Frame
 from vrkit.errors import ConfigError
 from vrkit.rig import preset
+from vrkit.testing import parametrize_with_checks
 from vrkit_homography import HomographySynthesizer, ground_plane_homography, rotation_homography
 
 SKY = 0.8
@@ -114,3 +115,8 @@ def test_batched_warp_and_target_resolution(source_rig):
 def test_bad_options_are_refused():
     with pytest.raises(ConfigError, match="mode"):
         HomographySynthesizer(mode="affine")
+
+
+@parametrize_with_checks([HomographySynthesizer])
+def test_vrkit_conformance(plugin, check):
+    check(plugin)

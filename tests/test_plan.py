@@ -231,14 +231,17 @@ def test_format_is_a_table_with_a_summary(recipe_file):
 
 
 def test_shipped_recipes_plan(tmp_path):
-    plan = plan_of(REPO / "recipes" / "pitch_sweep.yaml")
-    assert plan.counts() == {"prepare": 18, "fit": 0, "transform": 0, "train": 10, "evaluate": 34, "report": 1}
+    # The stand-in "lss" (BoringBEVModel) takes other options than the real one: drop them here.
+    real_options = ["model.options={}"]
+    plan = plan_of(REPO / "recipes" / "pitch_sweep.yaml", real_options)
+    # 9 test rigs + source and 2 oracle training rigs; source, extrinsic_aug, multi-rig nvs, 2 oracles.
+    assert plan.counts() == {"prepare": 12, "fit": 0, "transform": 1, "train": 5, "evaluate": 36, "report": 1}
     smoke = plan_of(REPO / "recipes" / "smoke.yaml")
     assert smoke.counts()["train"] == 3
     # smoke renders a smaller world, so it shares no data with the main job...
     assert smoke["prepare/source/train"].key != plan["prepare/source/train"].key
     # ...while two recipes differing only in training share all their data
-    short = plan_of(REPO / "recipes" / "pitch_sweep.yaml", ["train.max_steps=10"])
+    short = plan_of(REPO / "recipes" / "pitch_sweep.yaml", [*real_options, "train.max_steps=10"])
     assert all(short[s.id].key == s.key for s in plan.of_kind("prepare"))
 
 

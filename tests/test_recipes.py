@@ -364,10 +364,11 @@ def test_unknown_plugin_lists_the_installed_ones(tmp_path):
 
 
 def test_pitch_sweep_recipe_validates():
-    r = load(REPO / "recipes" / "pitch_sweep.yaml")
+    # The stand-in "lss" (BoringBEVModel) takes other options than the real one: drop them here.
+    r = load(REPO / "recipes" / "pitch_sweep.yaml", ["model.options={}"])
     assert r.name == "pitch_sweep"
     assert r.target_names == ("pitch-8", "pitch-4", "pitch-2", "pitch-1", "pitch+1", "pitch+2", "pitch+4", "pitch+8")
-    assert {e.kind for e in r.experiments} == {"source", "source_star", "extrinsic_aug", "oracle"}
+    assert {e.kind for e in r.experiments} == {"source", "source_star", "extrinsic_aug", "nvs", "oracle"}
     cam = r.source_rig.cameras[0]
     assert cam.width * cam.height <= 352 * 128
     assert (r.grid.x, r.grid.y, r.grid.resolution) == ((0.0, 50.0), (-25.0, 25.0), 0.5)

@@ -80,6 +80,8 @@ class HomographySynthesizer(ViewSynthesizer):
         if not max_ground_distance > 0:
             raise ConfigError("expected a positive distance in metres", key="synthesizers.homography.options.max_ground_distance")
         self.mode, self.interpolation, self.max_ground_distance = mode, interpolation, float(max_ground_distance)
+        # Sampling grids by calibration pair: they depend on nothing else, and a sweep has few rigs.
+        self._grid_cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
     def synthesize_frame(self, frame: Frame, target: RigSpec) -> Frame:
         images = frame.images
@@ -113,53 +115,76 @@ class HomographySynthesizer(ViewSynthesizer):
         """Batched warp: ``images [B, N, 3, H, W]`` to the target size ``(H_t, W_t)``.
 
         Returns ``(images [B, N, 3, H_t, W_t], valid [B, N, 1, H_t, W_t] bool)``. Calibrations are
-        ``[B, N, 3, 3]`` and ``[B, N, 4, 4]``; geometry is computed in float64 for accuracy.
+        ``[B, N, 3, 3]`` and ``[B, N, 4, 4]``. The sampling grid depends only on the calibrations, so
+        it is computed (in float64, for accuracy) once per distinct calibration in the batch and
+        cached across calls: a data set of one rig pays for it once.
         """
         B, N, C, H, W = images.shape
         H_t, W_t = size
-        dev = images.device
-        f64 = dict(dtype=torch.float64, device=dev)
-        K_s, ego_T_s, K_t, ego_T_t = (x.to(**f64) for x in (K_s, ego_T_s, K_t, ego_T_t))
-        # Target pixel centres (OpenCV: pixel (col, row) has its centre at (col, row)).
-        v, u = torch.meshgrid(torch.arange(H_t, **f64), torch.arange(W_t, **f64), indexing="ij")
-        p_t = torch.stack([u, v, torch.ones_like(u)], -1).reshape(1, 1, -1, 3)  # [1,1,P,3]
-
-        src_inf = self._map(torch.linalg.inv(rotation_homography(K_s, ego_T_s, K_t, ego_T_t)), p_t)
-        if self.mode == "rotation":
-            src, ok = src_inf
-        else:
-            src_gnd, ok_gnd = self._map(torch.linalg.inv(ground_plane_homography(K_s, ego_T_s, K_t, ego_T_t)), p_t)
-            # Where does the target ray meet the ground? Only rays going down, not too far away.
-            rays_t = (torch.linalg.inv(K_t)[:, :, None] @ p_t[..., None])[..., 0]  # [B,N,P,3] camera coords
-            rays_e = (ego_T_t[:, :, None, :3, :3] @ rays_t[..., None])[..., 0]
-            h_t = ego_T_t[..., 2, 3][..., None]
-            dist = h_t / (-rays_e[..., 2]).clamp_min(1e-12) * rays_e.norm(dim=-1)
-            hits = (rays_e[..., 2] < 0) & (h_t > 0) & (dist <= self.max_ground_distance) & ok_gnd
-            if self.mode == "ground":
-                src, ok = src_gnd, hits
-            else:
-                use = hits[..., None]
-                src = torch.where(use, src_gnd, src_inf[0])
-                ok = torch.where(hits, ok_gnd, src_inf[1])
-
-        # Normalise to grid_sample's [-1, 1] with align_corners=True: pixel 0 -> -1, W-1 -> +1.
-        gx = src[..., 0] / max(W - 1, 1) * 2 - 1
-        gy = src[..., 1] / max(H - 1, 1) * 2 - 1
-        grid = torch.stack([gx, gy], -1).reshape(B * N, H_t, W_t, 2).to(images.dtype)
+        calib = torch.cat(
+            [x.detach().to(torch.float64).reshape(B * N, -1) for x in (K_s, ego_T_s, K_t, ego_T_t)], -1
+        ).cpu()
+        grids, valids = [], []
+        for row in calib:
+            grid, valid = self._grid(row, (H, W), (H_t, W_t), images.device)
+            grids.append(grid)
+            valids.append(valid)
+        grid = torch.stack(grids).to(images.dtype)  # [BN, H_t, W_t, 2]
+        valid = torch.stack(valids).reshape(B, N, 1, H_t, W_t)
         flat = images.reshape(B * N, C, H, W)
         out = F.grid_sample(flat, grid, mode=self.interpolation, padding_mode="zeros", align_corners=True)
-        inside = (src[..., 0] >= 0) & (src[..., 0] <= W - 1) & (src[..., 1] >= 0) & (src[..., 1] <= H - 1) & ok
-        valid = inside.reshape(B, N, 1, H_t, W_t)
         out = out.reshape(B, N, C, H_t, W_t) * valid.to(out.dtype)
         return out, valid
 
+    def _grid(
+        self, calib: torch.Tensor, src_size: tuple[int, int], size: tuple[int, int], device: torch.device
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normalised sampling grid ``[H_t, W_t, 2]`` and valid mask ``[H_t, W_t]`` for one camera pair."""
+        key = (calib.numpy().tobytes(), src_size, size, str(device))
+        cache = self._grid_cache
+        if key in cache:
+            return cache[key]
+        H, W = src_size
+        H_t, W_t = size
+        f64 = dict(dtype=torch.float64, device=device)
+        c = calib.to(**f64)
+        K_s, ego_T_s = c[:9].reshape(3, 3), c[9:25].reshape(4, 4)
+        K_t, ego_T_t = c[25:34].reshape(3, 3), c[34:50].reshape(4, 4)
+        # Target pixel centres (OpenCV: pixel (col, row) has its centre at (col, row)).
+        v, u = torch.meshgrid(torch.arange(H_t, **f64), torch.arange(W_t, **f64), indexing="ij")
+        p_t = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3)  # [P, 3]
+
+        src_inf, ok_inf = self._map(torch.linalg.inv(rotation_homography(K_s, ego_T_s, K_t, ego_T_t)), p_t)
+        if self.mode == "rotation":
+            src, ok = src_inf, ok_inf
+        else:
+            src_gnd, ok_gnd = self._map(torch.linalg.inv(ground_plane_homography(K_s, ego_T_s, K_t, ego_T_t)), p_t)
+            # Where does the target ray meet the ground? Only rays going down, not too far away.
+            rays_e = p_t @ (ego_T_t[:3, :3] @ torch.linalg.inv(K_t)).T  # [P, 3] in ego axes
+            h_t = ego_T_t[2, 3]
+            dist = h_t / (-rays_e[:, 2]).clamp_min(1e-12) * rays_e.norm(dim=-1)
+            hits = (rays_e[:, 2] < 0) & (h_t > 0) & (dist <= self.max_ground_distance) & ok_gnd
+            if self.mode == "ground":
+                src, ok = src_gnd, hits
+            else:
+                src = torch.where(hits[:, None], src_gnd, src_inf)
+                ok = torch.where(hits, ok_gnd, ok_inf)
+        inside = (src[:, 0] >= 0) & (src[:, 0] <= W - 1) & (src[:, 1] >= 0) & (src[:, 1] <= H - 1) & ok
+        # Normalise to grid_sample's [-1, 1] with align_corners=True: pixel 0 -> -1, W-1 -> +1.
+        grid = torch.stack([src[:, 0] / max(W - 1, 1) * 2 - 1, src[:, 1] / max(H - 1, 1) * 2 - 1], -1)
+        result = (grid.reshape(H_t, W_t, 2), inside.reshape(H_t, W_t))
+        if len(cache) >= 32:  # a sweep has a handful of rigs; bound memory for long-running jobs
+            cache.pop(next(iter(cache)))
+        cache[key] = result
+        return result
+
     @staticmethod
     def _map(H_inv: torch.Tensor, p_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Source pixels for target pixels ``p_t`` and whether the source point lies in front."""
-        q = (H_inv[:, :, None] @ p_t[..., None])[..., 0]  # [B,N,P,3]
-        w = q[..., 2]
+        """Source pixels for target pixels ``p_t [P, 3]`` and whether the source point lies in front."""
+        q = p_t @ H_inv.T  # [P, 3]
+        w = q[:, 2]
         in_front = w > 1e-9
-        return q[..., :2] / torch.where(in_front, w, torch.ones_like(w))[..., None], in_front
+        return q[:, :2] / torch.where(in_front, w, torch.ones_like(w))[:, None], in_front
 
     @classmethod
     def example_options(cls) -> dict[str, Any]:

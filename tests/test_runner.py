@@ -1,0 +1,258 @@
+"""The stage executor: every experiment kind runs, outputs are reused, resumed, atomic; clear errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vrkit.errors import ConfigError, DataError, UnsupportedRigError
+from vrkit.recipes import build_plan, load_recipe
+from vrkit.registry import Registry
+from vrkit.runner import OutputError, execute, stage_folders
+from vrkit.runner import stages as stage_mod
+from vrkit.runner.stages import MODEL_FILE, transform_choice
+from vrkit.runner.store import DONE, StageStore
+from vrkit.testing.boring import BoringBEVModel, BoringDataset, BoringSynthesizer
+
+
+class RenderableBoring(BoringDataset):
+    """Boring frames for any rig (splits train and val), optionally with fewer training frames."""
+
+    renders_any_rig = True
+
+    def __init__(self, num_frames: int = 6, train_frames: int | None = None):
+        super().__init__(num_frames=num_frames)
+        self.train_frames = train_frames
+
+    def frames(self, split, rig=None):
+        frames = super().frames(split, rig)
+        if split == "train" and self.train_frames is not None:
+            return [frames[i] for i in range(self.train_frames)]
+        return frames
+
+
+class RecordedBoring(RenderableBoring):
+    renders_any_rig = False
+
+
+class FittedSynthesizer(BoringSynthesizer):
+    requires_fit = True
+
+    def __init__(self):
+        super().__init__()
+        self.mean = None
+
+    def fit(self, frames, *, trainer=None):
+        if len(frames) == 0:
+            raise DataError("nothing to fit on")
+        self.mean = torch.stack([frames[i].images.mean() for i in range(len(frames))]).mean()
+
+    def state_dict(self):
+        return {"mean": self.mean}
+
+    def load_state_dict(self, state):
+        self.mean = state["mean"]
+
+
+def make_registry():
+    reg = Registry([], disabled=())
+    reg.register("datasets", "boring", RenderableBoring)
+    reg.register("datasets", "recorded", RecordedBoring)
+    reg.register("bev_models", "boring", BoringBEVModel)
+    reg.register("synthesizers", "boring", BoringSynthesizer)
+    reg.register("synthesizers", "learned", FittedSynthesizer)
+    return reg
+
+
+RECIPE = """
+name: r
+seed: 1
+data: {adapter: boring, options: {num_frames: 6}, test_split: val}
+rigs:
+  source: {preset: nuscenes_front, resize: [64, 32]}
+  sweeps: [{pitch: [-4, 4]}]
+grid: {x: [0, 16], y: [-8, 8], resolution: 1.0}
+model: {name: boring, options: {channels: 4}}
+synthesizers:
+  boring: {name: boring}
+  learned: {name: learned}
+experiments:
+  - {kind: source}
+  - {kind: source_star}
+  - {kind: extrinsic_aug}
+  - {kind: nvs, synthesizer: boring, fractions: [0.5]}
+  - {kind: nvs, synthesizer: learned, fractions: [1.0], multi_rig: true}
+  - {kind: oracle}
+train: {max_steps: 2, batch_size: 2}
+trainer: {enable_progress_bar: false, accelerator: cpu}
+outputs: {examples: 1, plots: false}
+"""
+
+
+@pytest.fixture
+def recipe_file(tmp_path) -> Path:
+    path = tmp_path / "r.yaml"
+    path.write_text(RECIPE)
+    return path
+
+
+def load(path, overrides=()):
+    recipe = load_recipe(path, list(overrides), registry=make_registry())
+    return recipe, build_plan(recipe)
+
+
+def run(path, out, overrides=(), **kw):
+    recipe, plan = load(path, overrides)
+    return execute(plan, recipe, out, quiet=True, **kw), plan
+
+
+def test_every_experiment_runs_then_a_second_run_only_reports(recipe_file, tmp_path):
+    out = tmp_path / "out"
+    summary, plan = run(recipe_file, out)
+    assert set(summary["ran"]) == set(plan.ids)
+    folders = stage_folders(plan, out)
+    assert all(folders[s.id] is not None for s in plan if s.kind != "report")
+    rows = json.loads((out / "results.json").read_text())["results"]
+    assert len(rows) == len(plan.of_kind("evaluate"))
+    assert {r["method"] for r in rows} == {"source", "source_star", "extrinsic_aug", "nvs_boring@0.5",
+                                           "nvs_learned_multi@1", "oracle"}
+    for name in ("results.csv", "report.md", "report.html"):
+        assert (out / name).is_file()
+    # The checkpoint is plain tensors and strings.
+    blob = torch.load(folders["train/source"] / MODEL_FILE, weights_only=True)
+    assert set(blob) == {"state_dict", "vrkit_model"}
+    # Half the source frames were transformed for the single-rig nvs run: 6 -> 3.
+    done = json.loads((folders["transform/boring/pitch-4/0.5"] / DONE).read_text())
+    assert done["summary"]["frames"] == 3 and done["summary"]["of"] == 6
+
+    again, _ = run(recipe_file, out)
+    assert again["ran"] == ["report"]
+    assert set(again["reused"]) == set(plan.ids) - {"report"}
+
+
+SMALL = ["experiments=[{kind: source}, {kind: nvs, synthesizer: learned, fractions: [0.5]}]", "rigs.sweeps=[{pitch: [4]}]"]
+
+
+def test_changing_training_reruns_only_what_depends_on_it(recipe_file, tmp_path):
+    out = tmp_path / "out"
+    run(recipe_file, out, SMALL)
+    _, before = load(recipe_file, SMALL)
+    summary, after = run(recipe_file, out, [*SMALL, "train.lr=0.002"])
+    changed = {s.id for s in after if before[s.id].key != s.key}
+    assert set(summary["ran"]) == changed | {"report"}
+    assert {s.split("/")[0] for s in summary["ran"]} == {"train", "evaluate", "report"}
+    assert not any(s.startswith(("prepare/", "transform/", "fit/")) for s in summary["ran"])
+
+
+def test_an_interrupted_run_resumes_and_keeps_finished_stages(recipe_file, tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    real = stage_mod.RUNNERS["train"]
+    calls = []
+
+    def flaky(ctx):
+        calls.append(ctx.stage.id)
+        if len(calls) == 2:
+            (ctx.out / "partial.bin").write_bytes(b"half")  # half-written output, then Ctrl-C
+            raise KeyboardInterrupt
+        return real(ctx)
+
+    monkeypatch.setitem(stage_mod.RUNNERS, "train", flaky)
+    small = ["experiments=[{kind: source}, {kind: oracle}]", "rigs.sweeps=[{pitch: [4]}]"]
+    with pytest.raises(KeyboardInterrupt):
+        run(recipe_file, out, small)
+    monkeypatch.setitem(stage_mod.RUNNERS, "train", real)
+    assert not list((out / "stages").glob("*/.tmp-*")), "the interrupted stage's temporary folder is removed"
+    recipe, plan = load(recipe_file, small)
+    done_before = {k for k, v in stage_folders(plan, out).items() if v is not None}
+    assert calls[0] in done_before and calls[1] not in done_before
+    summary, _ = run(recipe_file, out, small)
+    assert not (set(summary["ran"]) & done_before)
+    assert calls[1] in summary["ran"]
+
+
+def test_a_folder_without_done_marker_is_never_trusted(recipe_file, tmp_path):
+    out = tmp_path / "out"
+    recipe, plan = load(recipe_file)
+    stage = plan["prepare/source/train"]
+    store = StageStore(out / "stages")
+    fake = store.folder(stage.kind, stage.id, stage.key)
+    fake.mkdir(parents=True)
+    (fake / "frames.pt").write_bytes(b"garbage from a killed process")
+    assert store.find(stage.key) is None
+    summary = execute(build_plan(recipe).select("prepare/source/train"), recipe, out, quiet=True)
+    assert summary["ran"] == ["prepare/source/train"]
+    found = store.find(stage.key)
+    assert found is not None and (found / DONE).is_file()
+
+
+def test_only_needs_finished_dependencies(recipe_file, tmp_path):
+    out = tmp_path / "out"
+    recipe, plan = load(recipe_file)
+    with pytest.raises(ConfigError, match="needs 'train/source'.*--with-deps"):
+        execute(plan.select("evaluate/source/source"), recipe, out, quiet=True)
+    summary = execute(plan.select("evaluate/source/source", with_deps=True), recipe, out, quiet=True)
+    assert set(summary["ran"]) == {"prepare/source/train", "prepare/source/test", "train/source", "evaluate/source/source"}
+    # Now the dependencies exist, so the next job may run a sibling evaluation alone.
+    with pytest.raises(ConfigError, match="prepare/pitch-4/test"):
+        execute(plan.select("evaluate/source/pitch-4"), recipe, out, quiet=True)
+    # The report runs on what is finished and lists the rest.
+    execute(plan.select("report"), recipe, out, quiet=True)
+    results = json.loads((out / "results.json").read_text())
+    assert [r["rig"] for r in results["results"]] == ["source"]
+    assert "evaluate/oracle/pitch-4" in results["missing"]
+
+
+def test_a_target_rig_recorded_data_cannot_produce_is_one_clear_error(recipe_file, tmp_path):
+    with pytest.raises(ConfigError, match="oracle needs frames rendered"):  # refused before anything runs
+        load(recipe_file, ["data.adapter=recorded"])
+    out = tmp_path / "out"
+    recipe, plan = load(recipe_file, ["data.adapter=recorded", "experiments=[{kind: source}]"])
+    with pytest.raises(UnsupportedRigError) as err:
+        execute(plan, recipe, out, quiet=True)
+    msg = str(err.value)
+    assert "\n" not in msg and "pitch" in msg and "cannot" in msg
+    # What finished before the failure is kept.
+    assert stage_folders(plan, out)["prepare/source/train"] is not None
+
+
+def test_a_synthesizer_that_needs_fitting_without_training_frames(recipe_file, tmp_path):
+    recipe, plan = load(recipe_file, ["data.options.train_frames=0"])
+    with pytest.raises(DataError, match="no frames"):
+        execute(plan.select("fit/learned", with_deps=True), recipe, tmp_path / "out", quiet=True)
+
+
+def test_unwritable_output_folder(recipe_file, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    recipe, plan = load(recipe_file)
+    with pytest.raises(OutputError, match="cannot write"):
+        execute(plan, recipe, blocker / "out", quiet=True)
+
+
+def test_a_write_error_inside_a_stage_keeps_earlier_outputs(recipe_file, tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    recipe, plan = load(recipe_file)
+
+    def disk_full(ctx):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setitem(stage_mod.RUNNERS, "train", disk_full)
+    with pytest.raises(OutputError, match="No space left on device"):
+        execute(plan, recipe, out, quiet=True)
+    folders = stage_folders(plan, out)
+    assert all(folders[s.id] is not None for s in plan.of_kind("prepare"))
+    assert not list((out / "stages").glob("*/.tmp-*"))
+
+
+def test_transform_choice_counts_and_is_seeded():
+    chosen, which = transform_choice(10, 0.5, 1, seed=0)
+    assert len(chosen) == 5 and len(set(chosen.tolist())) == 5 and (which == 0).all()
+    again, _ = transform_choice(10, 0.5, 1, seed=0)
+    assert np.array_equal(chosen, again)
+    all_frames, targets = transform_choice(10, 1.0, 3, seed=0)
+    assert all_frames.tolist() == list(range(10)) and set(targets.tolist()) <= {0, 1, 2}
+    assert len(transform_choice(3, 0.01, 1, seed=0)[0]) == 1  # never zero frames

@@ -1,0 +1,264 @@
+"""The report of a run: results tables, a Table-1-style ``report.md``, plots, example pictures and
+a self-contained ``report.html`` (pictures embedded as base64), all at the top of the run folder::
+
+    results.csv  results.json  report.md  report.html
+    plots/iou_vs_<delta>.png
+    examples/bev_<rig>.png         input image, BEV label, each method's prediction on that rig
+    examples/nvs_<stage>.png       source view, synthesized view, rendered target view
+
+It reads finished stage folders only (see :mod:`vrkit.runner`), so it is cheap and always
+rewritten; evaluations not finished yet are listed as missing instead of failing the report.
+Every file is written atomically.
+"""
+
+from __future__ import annotations
+
+import base64
+import datetime as _dt
+import html
+import json
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from vrkit.cache import atomic_write_bytes, atomic_write_text
+from vrkit.recipes import SOURCE, Recipe, build_plan
+from vrkit.recipes.schema import DELTA_NAMES
+from vrkit.report.figures import bev_picture, camera_picture, delta_plot, example_row, png
+from vrkit.report.tables import make_rows, markdown_table, rows_to_csv, rows_to_json
+
+__all__ = ["write_report", "collect", "plot_series"]
+
+_STAGES = "stages"
+
+
+def collect(recipe: Recipe, out: Path) -> dict[str, Any]:
+    """Finished evaluate, train and transform stages of ``recipe``'s full plan in ``out``."""
+    from vrkit.runner.store import StageStore
+
+    plan = build_plan(recipe)
+    store = StageStore(out / _STAGES)
+    found: dict[str, Any] = {"evaluate": [], "missing": [], "train": {}, "transform": [], "prepare": {}}
+    for stage in plan:
+        folder = store.find(stage.key, stage.kind)
+        if stage.kind == "evaluate":
+            if folder is None:
+                found["missing"].append(stage.id)
+                continue
+            metrics = json.loads((folder / "metrics.json").read_text())
+            prep = store.find(stage.dep_keys[1], "prepare")
+            found["evaluate"].append((stage, folder, metrics, prep))
+        elif stage.kind == "train" and folder is not None:
+            found["train"][stage.id] = store.done(folder)
+        elif stage.kind == "transform" and folder is not None:
+            found["transform"].append((stage, folder))
+        elif stage.kind == "prepare" and folder is not None:
+            found["prepare"][stage.id] = store.done(folder)
+    return found
+
+
+def plot_series(rows: list[dict], delta: str) -> dict[str, list[tuple[float, float]]]:
+    """``{method: [(delta value, iou)]}`` for the rigs that move along ``delta`` (and the source rig).
+
+    A rig counts when ``delta`` is one of its non-zero deltas (paired sweeps plot against each
+    of their deltas); the source rig gives the point at 0. Methods evaluated only on targets
+    (source*, oracle) take the source model's source-rig IoU at 0: on the source rig the source
+    model *is* their model.
+    """
+    series: dict[str, list[tuple[float, float]]] = {}
+    source_at_0 = next((r["iou"] for r in rows if r["kind"] == "source" and r["rig"] == SOURCE), None)
+    for r in rows:
+        moved = [d for d in DELTA_NAMES if abs(r[d]) > 1e-12]
+        if r["rig"] == SOURCE or not moved:
+            series.setdefault(r["method"], []).append((0.0, r["iou"]))
+        elif delta in moved:
+            series.setdefault(r["method"], []).append((r[delta], r["iou"]))
+    for r in rows:
+        if r["kind"] in ("source_star", "oracle") and source_at_0 is not None:
+            pts = series.setdefault(r["method"], [])
+            if not any(x == 0.0 for x, _ in pts):
+                pts.append((0.0, source_at_0))
+    return {m: p for m, p in series.items() if len(p) > 0}
+
+
+def _write(path: Path, data: str | bytes) -> None:
+    """Atomic write, then the usual permissions (temporary files are created private)."""
+    if isinstance(data, str):
+        atomic_write_text(path, data)
+    else:
+        atomic_write_bytes(path, data)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
+
+
+def _b64(data: bytes) -> str:
+    return "data:image/png;base64," + base64.b64encode(data).decode()
+
+
+def _bev_examples(recipe: Recipe, found: dict[str, Any], limit: int) -> dict[str, bytes]:
+    """Per rig: the input image, the label and each method's prediction, for the first frames."""
+    from vrkit.runner.data import load_prepared
+
+    by_rig: dict[str, list] = {}
+    for stage, folder, metrics, prep in found["evaluate"]:
+        by_rig.setdefault(stage.info["rig"], []).append((stage, folder, prep))
+    pictures: dict[str, bytes] = {}
+    for rig, evals in by_rig.items():
+        prep = evals[0][2]
+        if prep is None or limit <= 0:
+            continue
+        data = load_prepared(prep)
+        rows = []
+        for k in range(min(limit, len(data["images"]))):
+            label = data["bev"][k, 0]
+            bev = bev_picture(label)
+            tiles = [("input", camera_picture(data["images"][k], bev.shape[0])), ("label", bev)]
+            for stage, folder, _ in evals:
+                ex = torch.load(folder / "examples.pt", weights_only=True)
+                if len(ex["prob"]) > k:
+                    name = stage.info.get("experiment", "?")
+                    if stage.info.get("fraction") is not None:
+                        name += f"@{stage.info['fraction']:g}"
+                    tiles.append((name, bev_picture(label, ex["prob"][k, 0].float() / 255)))
+            rows.append(example_row(tiles))
+        width = max(r.shape[1] for r in rows)
+        rows = [np.concatenate([r, np.full((r.shape[0], width - r.shape[1], 3), 255, np.uint8)], 1) for r in rows]
+        pictures[rig] = png(np.concatenate(rows, 0))
+    return pictures
+
+
+def _nvs_examples(found: dict[str, Any]) -> dict[str, bytes]:
+    pictures = {}
+    for stage, folder in found["transform"]:
+        path = folder / "examples.pt"
+        if not path.is_file():
+            continue
+        ex = torch.load(path, weights_only=True)
+        rows = []
+        for k in range(len(ex["target"])):
+            h = int(ex["source"][k].shape[-2]) * 2
+            tiles = [
+                ("source view", camera_picture(ex["source"][k], h)),
+                (f"synthesized {ex['target'][k]}", camera_picture(ex["synthesized"][k], h)),
+                (f"rendered {ex['target'][k]}", camera_picture(ex["rendered"][k], h)),
+            ]
+            rows.append(example_row(tiles))
+        if rows:
+            name = stage.id.split("/", 1)[1].replace("/", "_")
+            pictures[name] = png(np.concatenate(rows, 0))
+    return pictures
+
+
+def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mapping[str, Path] | None = None,
+                 extra: Mapping[str, Path] | None = None) -> str:
+    """Write every report file into ``out``; return a one-line summary.
+
+    ``plan``, ``eval_folders`` and ``extra`` are accepted for the runner's convenience; the
+    report always reads the recipe's full plan so that ``--only`` runs report everything done.
+    """
+    out = Path(out)
+    found = collect(recipe, out)
+    rig_order = [SOURCE, *recipe.target_names]
+    rows = make_rows([(s.info, m) for s, _, m, _ in found["evaluate"]], rig_order)
+    trains = {k: {"seconds": v.get("seconds"), **(v.get("summary") or {})} for k, v in found["train"].items()}
+    meta = {
+        "recipe": recipe.name,
+        "written": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "classes": list(recipe.grid.class_names),
+        "missing": found["missing"],
+        "train": trains,
+        "units": {"yaw": "deg", "pitch": "deg", "roll": "deg", "height": "m", "depth": "m", "lateral": "m"},
+    }
+    _write(out / "results.csv", rows_to_csv(rows))
+    _write(out / "results.json", rows_to_json(rows, meta))
+
+    plots: dict[str, bytes] = {}
+    if recipe.outputs.plots and rows:
+        moving = [d for d in DELTA_NAMES if any(abs(r[d]) > 1e-12 for r in rows)]
+        for d in moving:
+            plots[d] = delta_plot(d, plot_series(rows, d), title=f"{recipe.name}: IoU against {d}")
+            _write(out / "plots" / f"iou_vs_{d}.png", plots[d])
+    examples = _bev_examples(recipe, found, int(recipe.outputs.examples))
+    for rig, data in examples.items():
+        _write(out / "examples" / f"bev_{rig}.png", data)
+    nvs = _nvs_examples(found) if recipe.outputs.examples else {}
+    for name, data in nvs.items():
+        _write(out / "examples" / f"nvs_{name}.png", data)
+
+    table = markdown_table(rows, rig_order)
+    md = _markdown(recipe, rows, table, meta, plots, examples, nvs)
+    _write(out / "report.md", md)
+    if recipe.outputs.html:
+        _write(out / "report.html", _html(recipe, table, rows, meta, plots, examples, nvs))
+    missing = f", {len(found['missing'])} evaluations not run yet" if found["missing"] else ""
+    return f"{len(rows)} results{missing}; report in {out / 'report.md'}"
+
+
+def _train_lines(meta: dict) -> list[str]:
+    lines = []
+    for sid, t in meta["train"].items():
+        lines.append(f"- `{sid}`: {t.get('steps')} steps on {t.get('frames')} frames in {t.get('seconds')} s "
+                     f"({t.get('samples_per_s')} samples/s), final loss {t.get('final_loss') if t.get('final_loss') is None else round(t['final_loss'], 4)}")
+    return lines
+
+
+def _markdown(recipe, rows, table, meta, plots, examples, nvs) -> str:
+    lines = [f"# vrkit report: {recipe.name}", "", f"Written {meta['written']}. Classes: {', '.join(meta['classes'])}.",
+             "Dataset-level IoU (logits > 0) on the test split, per rig. In parentheses: the share of the "
+             "source-to-oracle gap the method recovers on that rig, (IoU - IoU_source) / (IoU_oracle - IoU_source).",
+             "", table, ""]
+    if meta["missing"]:
+        lines += [f"Not run yet: {', '.join(meta['missing'])}", ""]
+    lines += ["## Training", "", *_train_lines(meta), ""]
+    if plots:
+        lines += ["## Plots", ""] + [f"![IoU against {d}](plots/iou_vs_{d}.png)" for d in plots] + [""]
+    if examples:
+        lines += ["## Examples: input, label, predictions (white: hit, red: false positive, blue: miss)", ""]
+        lines += [f"![{r}](examples/bev_{r}.png)" for r in examples] + [""]
+    if nvs:
+        lines += ["## View synthesis: source, synthesized, rendered target", ""]
+        lines += [f"![{n}](examples/nvs_{n}.png)" for n in nvs] + [""]
+    lines += ["Full results: `results.csv`, `results.json`."]
+    return "\n".join(lines) + "\n"
+
+
+def _md_table_to_html(table: str) -> str:
+    lines = [l for l in table.splitlines() if l.strip()]
+    head = [c.strip() for c in lines[0].strip("|").split("|")]
+    body = [[c.strip() for c in l.strip("|").split("|")] for l in lines[2:]]
+    out = ["<table><thead><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in head) + "</tr></thead><tbody>"]
+    for r in body:
+        out.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>")
+    out.append("</tbody></table>")
+    return "\n".join(out)
+
+
+def _html(recipe, table, rows, meta, plots, examples, nvs) -> str:
+    parts = [
+        "<!doctype html><html><head><meta charset='utf-8'>",
+        f"<title>vrkit report: {html.escape(recipe.name)}</title>",
+        "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}"
+        "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}"
+        "td:first-child,th:first-child{text-align:left}img{max-width:100%;margin:4px 0}</style></head><body>",
+        f"<h1>vrkit report: {html.escape(recipe.name)}</h1>",
+        f"<p>Written {html.escape(meta['written'])}. Dataset-level IoU (logits &gt; 0) per rig; in parentheses the "
+        "share of the source-to-oracle gap recovered.</p>",
+        _md_table_to_html(table),
+    ]
+    if meta["missing"]:
+        parts.append(f"<p>Not run yet: {html.escape(', '.join(meta['missing']))}</p>")
+    parts.append("<h2>Training</h2><ul>" + "".join(f"<li>{html.escape(l[2:])}</li>" for l in _train_lines(meta)) + "</ul>")
+    if plots:
+        parts.append("<h2>Plots</h2>" + "".join(f"<img alt='IoU against {d}' src='{_b64(b)}'>" for d, b in plots.items()))
+    if examples:
+        parts.append("<h2>Examples</h2><p>Input, label, predictions (white: hit, red: false positive, blue: miss).</p>")
+        parts += [f"<h3>{html.escape(r)}</h3><img alt='{html.escape(r)}' src='{_b64(b)}'>" for r, b in examples.items()]
+    if nvs:
+        parts.append("<h2>View synthesis</h2><p>Source view, synthesized view, rendered target view.</p>")
+        parts += [f"<h3>{html.escape(n)}</h3><img alt='{html.escape(n)}' src='{_b64(b)}'>" for n, b in nvs.items()]
+    parts.append("</body></html>")
+    return "\n".join(parts)

@@ -1,0 +1,159 @@
+"""The stage executor behind ``vrkit run``: runs a plan's stages in order, reusing finished ones.
+
+Each stage's output is a folder ``<out>/stages/<kind>/<slug>-<key>/`` (see
+:mod:`vrkit.runner.store`) written atomically with a ``done.json`` marker last. A stage whose
+key already has a finished folder is reused, so a second run of the same recipe only rewrites
+the report, an interrupted run resumes at the first unfinished stage, and changing one recipe
+section reruns exactly the stages whose keys change (the plan's keys hash every input).
+
+``--only PATTERN`` (``plan.select``) runs just the chosen stages; their dependencies must be
+finished already (in the same output folder) unless ``--with-deps`` brings them into the plan.
+The report is the exception: it always runs on whatever is finished and lists what is not.
+
+Example:
+    >>> from vrkit.recipes import load_recipe, build_plan  # doctest: +SKIP
+    >>> recipe = load_recipe("recipes/smoke.yaml")  # doctest: +SKIP
+    >>> execute(build_plan(recipe), recipe, recipe.outputs.dir)  # doctest: +SKIP
+    0
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+from vrkit.errors import ConfigError
+from vrkit.recipes import Plan, Recipe, Stage
+from vrkit.runner.progress import Progress, format_seconds
+from vrkit.runner.store import OutputError, StageStore, os_error
+from vrkit.runner.stages import RUNNERS, StageContext
+
+__all__ = ["execute", "StageStore", "OutputError", "stage_folders", "RunSummary"]
+
+STAGES_DIR = "stages"
+
+
+class RunSummary(dict):
+    """What :func:`execute` did: ``{"ran": [ids], "reused": [ids], "seconds": float}`` (an int-like 0)."""
+
+    def __int__(self) -> int:
+        return 0
+
+
+def stage_folders(plan: Plan, out_dir: str | os.PathLike) -> dict[str, Path | None]:
+    """Stage id -> its finished output folder (None when not done yet)."""
+    store = StageStore(Path(out_dir) / STAGES_DIR)
+    return {s.id: store.find(s.key, s.kind) for s in plan}
+
+
+def _check_writable(out: Path) -> None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise os_error(err, out) from None
+
+
+def execute(
+    plan: Plan,
+    recipe: Recipe,
+    out_dir: str | os.PathLike,
+    *,
+    quiet: bool = False,
+    stream: Any = None,
+    force: Sequence[str] = (),
+) -> RunSummary:
+    """Run the stages of ``plan`` for ``recipe``, writing into ``out_dir``.
+
+    Args:
+        plan: from :func:`vrkit.recipes.build_plan` (possibly ``select``-ed with ``--only``).
+        recipe: the validated recipe the plan was built from.
+        out_dir: the run folder: stage outputs under ``stages/``, the report files at the top.
+        quiet: no progress lines (Lightning's bar follows ``trainer.enable_progress_bar``).
+        stream: where progress goes (default stderr).
+        force: ids of stages to redo even when finished.
+
+    Returns:
+        a :class:`RunSummary` (``int()`` is the exit status, 0).
+
+    Raises:
+        ConfigError: a selected stage depends on one that is neither finished nor selected.
+        OutputError: the output folder cannot be written; nothing finished is touched.
+        VrkitError: from a stage (unrenderable rig, empty split, ...), with one line.
+    """
+    out = Path(out_dir)
+    _check_writable(out)
+    store = StageStore(out / STAGES_DIR)
+    store.clean_stale()
+    folders: dict[str, Path] = {}
+    todo: list[Stage] = []
+    reused: list[str] = []
+    for stage in plan:
+        found = None if stage.id in force else store.find(stage.key, stage.kind)
+        if stage.kind != "report" and found is not None:
+            folders[stage.id] = found
+            reused.append(stage.id)
+        else:
+            todo.append(stage)
+    # --only: every dependency must be done already or run now.
+    planned = {s.id for s in todo}
+    for stage in todo:
+        if stage.kind == "report":  # reports what is finished and lists the rest as not run yet
+            continue
+        for dep, key in zip(stage.deps, stage.dep_keys):
+            if dep in folders or dep in planned:
+                continue
+            found = store.find(key)
+            if found is None:
+                raise ConfigError(
+                    f"stage {stage.id!r} needs {dep!r}, which is not finished in {out}; run it first "
+                    f"(--only {dep!r}) or add --with-deps"
+                )
+            folders[dep] = found
+
+    progress = Progress([s.kind for s in todo], stream=stream, quiet=quiet)
+    if reused and not quiet:
+        progress._print(f"{len(reused)} of {len(plan)} stages already done in {out / STAGES_DIR}; {len(todo)} to run")
+    ran: list[str] = []
+    t0 = time.perf_counter()
+    for stage in todo:
+        progress.start(stage.id, stage.kind)
+        start = time.perf_counter()
+        if stage.kind == "report":
+            from vrkit.report import write_report
+
+            note = write_report(plan, recipe, out, {d: folders[d] for d in stage.deps if d in folders},
+                                extra=folders)
+            progress.finish(stage.kind, time.perf_counter() - start, note)
+            ran.append(stage.id)
+            continue
+        tmp = store.begin(stage.kind, stage.id, stage.key)
+        ctx = StageContext(recipe, stage, {d: folders[d] for d in stage.deps}, tmp, progress.update)
+        try:
+            summary = RUNNERS[stage.kind](ctx)
+        except OSError as err:
+            store.abort(tmp)
+            raise os_error(err, tmp.parent) from None
+        except BaseException:
+            store.abort(tmp)
+            raise
+        seconds = time.perf_counter() - start
+        folders[stage.id] = store.commit(tmp, stage.kind, stage.id, stage.key,
+                                         {"deps": list(stage.deps), "seconds": round(seconds, 3),
+                                          "info": _plain(stage.info), "summary": _plain(summary)})
+        progress.finish(stage.kind, seconds)
+        ran.append(stage.id)
+    total = time.perf_counter() - t0
+    if not quiet:
+        progress._print(f"finished {len(ran)} stage(s), reused {len(reused)}, in {format_seconds(total)}; outputs in {out}")
+    return RunSummary(ran=ran, reused=reused, seconds=total)
+
+
+def _plain(value: Any) -> Any:
+    import json
+
+    return json.loads(json.dumps(value, default=str))

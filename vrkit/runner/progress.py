@@ -1,0 +1,76 @@
+"""Progress lines: which stage (i/n), how far within it, and the estimated time left.
+
+Estimates use the durations of stages finished in this run (per kind; the overall mean for a
+kind not seen yet) and, for stages already done in earlier runs, the seconds recorded in their
+``done.json``. Training shows Lightning's own progress bar in addition.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import TextIO
+
+__all__ = ["Progress", "format_seconds"]
+
+
+def format_seconds(seconds: float) -> str:
+    seconds = max(0.0, float(seconds))
+    if seconds < 60:
+        return f"{seconds:.0f}s"
+    if seconds < 3600:
+        return f"{int(seconds // 60)}m{int(seconds % 60):02d}s"
+    return f"{int(seconds // 3600)}h{int(seconds % 3600 // 60):02d}m"
+
+
+#: Rough first guesses (seconds) per kind before anything was measured.
+_GUESS = {"prepare": 30.0, "fit": 60.0, "transform": 20.0, "train": 120.0, "evaluate": 10.0, "report": 5.0}
+
+
+class Progress:
+    """Prints one line per stage start/finish and throttled in-stage updates to ``stream``."""
+
+    def __init__(self, kinds: list[str], stream: TextIO | None = None, quiet: bool = False):
+        self.kinds = list(kinds)  # kinds of the stages still to run, in order
+        self.stream = stream or sys.stderr
+        self.quiet = quiet
+        self.durations: dict[str, list[float]] = {}
+        self.total = len(kinds)
+        self.index = 0
+        self._last = 0.0
+        self._start = 0.0
+        self._stage = ""
+
+    def _estimate(self, kind: str) -> float:
+        seen = self.durations.get(kind)
+        if seen:
+            return sum(seen) / len(seen)
+        return _GUESS.get(kind, 30.0)
+
+    def remaining(self) -> float:
+        return sum(self._estimate(k) for k in self.kinds[self.index:])
+
+    def _print(self, text: str) -> None:
+        if not self.quiet:
+            print(text, file=self.stream, flush=True)
+
+    def start(self, stage_id: str, kind: str) -> None:
+        self._stage, self._start, self._last = stage_id, time.perf_counter(), 0.0
+        self._print(f"[{self.index + 1}/{self.total}] {stage_id} ... (about {format_seconds(self.remaining())} left)")
+
+    def update(self, done: int, total: int) -> None:
+        now = time.perf_counter()
+        if now - self._last < 5.0 and done < total:
+            return
+        self._last = now
+        elapsed = now - self._start
+        eta = elapsed / max(done, 1) * (total - done)
+        self._print(f"    {self._stage}: {done}/{total} ({100 * done / max(total, 1):.0f}%, {format_seconds(eta)} left in this stage)")
+
+    def finish(self, kind: str, seconds: float, note: str = "") -> None:
+        self.durations.setdefault(kind, []).append(seconds)
+        self.index += 1
+        self._print(f"    done in {format_seconds(seconds)}{(' - ' + note) if note else ''}")
+
+    def skip(self) -> None:
+        self.index += 1

@@ -1,0 +1,372 @@
+"""What each stage kind does. Every function writes into ``ctx.out`` (a temporary folder) and
+returns a small JSON-able summary that goes into the stage's ``done.json``.
+
+- prepare: adapter frames of one split and rig -> ``frames.pt`` (see :mod:`vrkit.runner.data`).
+- fit: a synthesizer with ``requires_fit`` trained on the source training frames -> ``synthesizer.pt``.
+- transform: a fraction of the source training frames re-rendered to the target rig(s) ->
+  ``frames.pt`` of the transformed frames only (``source_index`` says which source frames they
+  replace) and ``examples.pt`` (synthesized next to rendered target views, renderable data only).
+- train: BEVTask + lightning.Trainer(**recipe.trainer, max_steps=train.max_steps) -> ``model.pt``
+  (``{"state_dict", "vrkit_model"}``, loadable with ``torch.load(weights_only=True)``).
+- evaluate: dataset-level BinaryJaccardIndex (logits > 0) per class on one rig's test frames ->
+  ``metrics.json`` and ``examples.pt`` (the first frames' predicted probabilities).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch.utils.data import ConcatDataset, DataLoader, Dataset
+
+from vrkit.errors import ConfigError, DataError, UnsupportedRigError
+from vrkit.recipes import SOURCE, Recipe, Stage
+from vrkit.runner.data import (
+    PreparedFrames,
+    PreparedSamples,
+    load_prepared,
+    pack_frames,
+    rig_calibration,
+    save_prepared,
+)
+
+__all__ = ["StageContext", "RUNNERS", "MODEL_FILE", "METRICS_FILE", "EXAMPLES_FILE", "load_model"]
+
+MODEL_FILE = "model.pt"
+METRICS_FILE = "metrics.json"
+EXAMPLES_FILE = "examples.pt"
+SYNTH_FILE = "synthesizer.pt"
+#: Frames whose pictures a transform stage keeps (synthesized beside rendered).
+TRANSFORM_EXAMPLES = 2
+
+
+@dataclass
+class StageContext:
+    """What a stage function gets: the recipe, the stage, its dependencies' folders, its output folder."""
+
+    recipe: Recipe
+    stage: Stage
+    deps: dict[str, Path]
+    out: Path
+    progress: Callable[[int, int], None] = lambda done, total: None
+    cache: dict[str, Any] = field(default_factory=dict)
+
+    def dep(self, kind: str, index: int = 0) -> Path:
+        """The folder of the ``index``-th dependency of ``kind``."""
+        found = [p for d, p in self.deps.items() if d.split("/", 1)[0] == kind]
+        if len(found) <= index:
+            raise ConfigError(f"stage {self.stage.id!r} has no {kind} dependency #{index}")
+        return found[index]
+
+    def prepared(self, folder: Path) -> dict[str, Any]:
+        key = str(folder)
+        if key not in self.cache:
+            self.cache[key] = load_prepared(folder)
+        return self.cache[key]
+
+
+def _adapter(recipe: Recipe):
+    return recipe.data.adapter.create()
+
+
+# -- prepare -----------------------------------------------------------------------------------
+
+
+def run_prepare(ctx: StageContext) -> dict[str, Any]:
+    r, info = ctx.recipe, ctx.stage.info
+    adapter = _adapter(r)
+    split, label = info["split"], info["rig"]
+    if split not in adapter.splits():
+        raise DataError(f"data.adapter {r.data.adapter.name!r} has no split {split!r}; it offers {list(adapter.splits())}")
+    rig = r.rig(label)
+    try:
+        frames = adapter.frames(split, rig)
+    except UnsupportedRigError as err:
+        raise UnsupportedRigError(f"cannot prepare rig {label!r} ({ctx.stage.id}): {err}") from None
+    total = len(frames)
+    if total == 0:
+        raise DataError(f"split {split!r} of data.adapter {r.data.adapter.name!r} has no frames")
+    data = pack_frames((frames[i] for i in range(total)), r.grid, progress=lambda k: ctx.progress(k, total))
+    save_prepared(data, ctx.out)
+    return {"frames": total, "image_size": list(data["images"].shape[-1:-3:-1]), "positive_cells": float(data["bev"].float().mean())}
+
+
+# -- fit ---------------------------------------------------------------------------------------
+
+
+def run_fit(ctx: StageContext) -> dict[str, Any]:
+    name = ctx.stage.info["synthesizer"]
+    ref = ctx.recipe.synthesizers[name]
+    data = ctx.prepared(ctx.dep("prepare"))
+    frames = PreparedFrames(data)
+    if len(frames) == 0:
+        raise DataError(f"synthesizer {name!r} needs fitting but the source training split has no frames")
+    synth = ref.create()
+    synth.fit(frames, trainer=dict(ctx.recipe.trainer))
+    torch.save(synth.state_dict(), ctx.out / SYNTH_FILE)
+    return {"frames": len(frames)}
+
+
+def _synthesizer(ctx: StageContext, name: str):
+    synth = ctx.recipe.synthesizers[name].create()
+    fitted = [p for d, p in ctx.deps.items() if d.startswith("fit/")]
+    if fitted:
+        synth.load_state_dict(torch.load(fitted[0] / SYNTH_FILE, weights_only=True, map_location="cpu"))
+    elif getattr(synth, "requires_fit", False):
+        raise DataError(f"synthesizer {name!r} needs fitting but no fit stage output was found")
+    return synth
+
+
+# -- transform ---------------------------------------------------------------------------------
+
+
+def transform_choice(n: int, fraction: float, n_targets: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Which of ``n`` source frames are transformed and to which target (index into the targets).
+
+    ``round(fraction * n)`` frames (at least one), chosen by a seeded permutation; with several
+    targets each chosen frame goes to a target drawn uniformly (the multi-rig experiment).
+    """
+    rng = np.random.default_rng([seed, 7919])
+    count = min(n, max(1, int(round(fraction * n))))
+    chosen = np.sort(rng.permutation(n)[:count])
+    targets = rng.integers(0, n_targets, size=count) if n_targets > 1 else np.zeros(count, dtype=np.int64)
+    return chosen, targets
+
+
+def run_transform(ctx: StageContext) -> dict[str, Any]:
+    r, info = ctx.recipe, ctx.stage.info
+    name = info["synthesizer"]
+    synth = _synthesizer(ctx, name)
+    data = ctx.prepared(ctx.dep("prepare"))
+    source = PreparedFrames(data)
+    labels = list(info["targets"])
+    rigs = [r.rig(t) for t in labels]
+    chosen, which = transform_choice(len(source), float(info["fraction"]), len(rigs), r.seed)
+    total = len(chosen)
+
+    def frames():
+        for k, (i, t) in enumerate(zip(chosen, which)):
+            yield synth.synthesize(source[int(i)], rigs[int(t)])
+            ctx.progress(k + 1, total)
+
+    out = pack_frames(frames(), r.grid, source_index=chosen.tolist())
+    out["target_index"] = torch.as_tensor(which, dtype=torch.long)
+    out["target_labels"] = labels
+    save_prepared(out, ctx.out)
+    _transform_examples(ctx, source, chosen, which, rigs, labels, out)
+    return {"frames": total, "of": len(source), "targets": labels}
+
+
+def _transform_examples(ctx, source, chosen, which, rigs, labels, out) -> None:
+    """Source view, synthesized view and (renderable data) the rendered target view of a few frames."""
+    r = ctx.recipe
+    adapter = _adapter(r)
+    rendered = None
+    ex: dict[str, Any] = {"source": [], "synthesized": [], "valid": [], "rendered": [], "target": []}
+    for k in range(min(TRANSFORM_EXAMPLES, len(chosen))):
+        i, t = int(chosen[k]), int(which[k])
+        ex["source"].append(data_u8(source[i].images))
+        ex["synthesized"].append(out["images"][k])
+        ex["valid"].append(out["valid"][k] if out["valid"] is not None else torch.ones_like(out["images"][k][:, :1], dtype=torch.bool))
+        ex["target"].append(labels[t])
+        image = None
+        if adapter.renders_any_rig:
+            try:
+                rendered = adapter.frames(r.data.train_split, rigs[t])
+                image = data_u8(rendered[i].images)
+            except Exception:  # pictures are a bonus: a renderer hiccup must not fail the stage
+                image = None
+        ex["rendered"].append(image if image is not None else torch.zeros_like(out["images"][k]))
+    ex = {k: (torch.stack(v) if v and isinstance(v[0], torch.Tensor) else v) for k, v in ex.items()}
+    torch.save(ex, ctx.out / EXAMPLES_FILE)
+
+
+def data_u8(images: torch.Tensor) -> torch.Tensor:
+    return (images.detach().float().clamp(0, 1) * 255).round().to(torch.uint8).cpu()
+
+
+# -- train -------------------------------------------------------------------------------------
+
+
+def _train_spec(ctx: StageContext):
+    r = ctx.recipe
+    name = ctx.stage.info.get("experiment")
+    exp = r.experiment(name) if name else None
+    return (exp.train if exp is not None and exp.train is not None else r.train), exp
+
+
+def _native_size(data: dict[str, Any]) -> tuple[int, int]:
+    return int(data["images"].shape[-1]), int(data["images"].shape[-2])
+
+
+def _datasets(ctx: StageContext, spec, sets: list[tuple[dict, list[int] | None]], extrinsic_bounds) -> Dataset:
+    """Training samples from ``(prepared data, indices)`` pairs: straight from the tensors when
+    nothing is augmented or resized, else through :class:`~vrkit.training.BEVFrameDataset`."""
+    from vrkit.training import BEVFrameDataset, ExtrinsicAugmentation, ImageAugmentation
+
+    size = tuple(spec.image_size) if spec.image_size else None
+    parts: list[Dataset] = []
+    for data, idx in sets:
+        if idx is not None and len(idx) == 0:
+            continue
+        plain = not spec.augment and extrinsic_bounds is None and (size is None or size == _native_size(data))
+        if plain:
+            parts.append(PreparedSamples(data, idx))
+        else:
+            aug = ImageAugmentation() if spec.augment else None
+            ext = None
+            if extrinsic_bounds is not None:
+                deg = {k: [math.degrees(v) for v in extrinsic_bounds.get(k, (0.0, 0.0))] for k in ("yaw", "pitch", "roll")}
+                ext = ExtrinsicAugmentation(yaw_deg=tuple(deg["yaw"]), pitch_deg=tuple(deg["pitch"]), roll_deg=tuple(deg["roll"]))
+            parts.append(BEVFrameDataset(PreparedFrames(data, idx), ctx.recipe.grid, size, aug, ext, seed=ctx.recipe.seed))
+    if not parts:
+        raise DataError(f"stage {ctx.stage.id}: no training frames")
+    return parts[0] if len(parts) == 1 else ConcatDataset(parts)
+
+
+def build_model(recipe: Recipe):
+    return recipe.model.create(grid=recipe.grid)
+
+
+def run_train(ctx: StageContext) -> dict[str, Any]:
+    import lightning as L
+
+    from vrkit.training import BEVTask
+
+    r, inputs = ctx.recipe, ctx.stage.inputs
+    spec, _ = _train_spec(ctx)
+    mode = inputs.get("mode", "source")
+    prepared = [p for d, p in ctx.deps.items() if d.startswith("prepare/")]
+    transformed = [p for d, p in ctx.deps.items() if d.startswith("transform/")]
+    base = ctx.prepared(prepared[0])
+    sets: list[tuple[dict, list[int] | None]]
+    if transformed:
+        synth = ctx.prepared(transformed[0])
+        replaced = set(synth["source_index"].tolist())
+        sets = [(base, [i for i in range(len(base["images"])) if i not in replaced]), (synth, None)]
+    else:
+        sets = [(base, None)]
+    bounds = inputs.get("bounds") if mode == "extrinsic_aug" else None
+    if mode == "extrinsic_aug" and bounds is None:
+        bounds = {}
+    dataset = _datasets(ctx, spec, sets, bounds)
+
+    L.seed_everything(r.seed, workers=True, verbose=False)
+    model = build_model(r)
+    task = BEVTask(model, loss=spec.loss, pos_weight=spec.pos_weight, lr=spec.lr, weight_decay=spec.weight_decay,
+                   schedule=spec.schedule, eval_names=[], val_names=[])
+    generator = torch.Generator().manual_seed(r.seed)
+    loader = DataLoader(dataset, batch_size=spec.batch_size, shuffle=True, num_workers=spec.num_workers,
+                        persistent_workers=spec.num_workers > 0, drop_last=len(dataset) > spec.batch_size,
+                        generator=generator)
+    options = {"logger": False, "enable_checkpointing": False, "enable_model_summary": False,
+               "num_sanity_val_steps": 0, "limit_val_batches": 0, "default_root_dir": str(ctx.out / "lightning")}
+    options.update(r.trainer)
+    options["max_steps"] = spec.max_steps
+    trainer = L.Trainer(**options)
+    start = time.perf_counter()
+    trainer.fit(task, train_dataloaders=loader)
+    seconds = time.perf_counter() - start
+    if trainer.global_step < spec.max_steps and trainer.interrupted:
+        raise KeyboardInterrupt
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    cls = type(model)
+    torch.save({"state_dict": state,
+                "vrkit_model": {"name": r.model.name, "class": f"{cls.__module__}.{cls.__qualname__}",
+                                "options": json.dumps(r.model.options, sort_keys=True, default=str),
+                                "grid": json.dumps(r.grid.to_dict(), sort_keys=True)}},
+               ctx.out / MODEL_FILE)
+    _remove(ctx.out / "lightning")
+    loss = trainer.callback_metrics.get("train/loss")
+    return {"steps": int(trainer.global_step), "frames": len(dataset), "seconds": round(seconds, 2),
+            "samples_per_s": round(trainer.global_step * spec.batch_size / max(seconds, 1e-9), 2),
+            "final_loss": None if loss is None else float(loss), "mode": mode}
+
+
+def _remove(path: Path) -> None:
+    import shutil
+
+    shutil.rmtree(path, ignore_errors=True)
+
+
+def load_model(recipe: Recipe, folder: Path):
+    """The trained model of a train stage folder, rebuilt from the recipe and its state dict."""
+    model = build_model(recipe)
+    blob = torch.load(Path(folder) / MODEL_FILE, weights_only=True, map_location="cpu")
+    model.load_state_dict(blob["state_dict"])
+    return model
+
+
+# -- evaluate ----------------------------------------------------------------------------------
+
+
+def eval_device(recipe: Recipe) -> torch.device:
+    """Where evaluation runs: a GPU when the trainer block asks for one (or ``auto``) and one exists."""
+    acc = str(recipe.trainer.get("accelerator", "auto")).lower()
+    if acc in ("gpu", "cuda", "auto") and torch.cuda.is_available():
+        return torch.device("cuda")
+    return torch.device("cpu")
+
+
+def run_evaluate(ctx: StageContext) -> dict[str, Any]:
+    from torchmetrics.classification import BinaryJaccardIndex
+
+    r, stage = ctx.recipe, ctx.stage
+    spec, _ = _train_spec(ctx)
+    model = load_model(r, ctx.dep("train"))
+    device = eval_device(r)
+    model.to(device).eval()
+    data = ctx.prepared(ctx.dep("prepare"))
+    calib_cams = stage.inputs.get("calibration")
+    calibration = None
+    if calib_cams is not None:
+        calibration = rig_calibration(r.rig(SOURCE), _native_size(data))
+    size = tuple(spec.image_size) if spec.image_size else None
+    if size is None or size == _native_size(data):
+        dataset: Dataset = PreparedSamples(data, calibration=calibration)
+    else:
+        from vrkit.training import BEVFrameDataset
+
+        dataset = BEVFrameDataset(PreparedFrames(data), r.grid, size, calibration_rig=r.rig(SOURCE) if calib_cams else None)
+    names = r.grid.class_names
+    metrics = [BinaryJaccardIndex().to(device) for _ in range(len(names))]
+    total_metric = BinaryJaccardIndex().to(device)
+    keep = int(r.outputs.examples)
+    kept: list[torch.Tensor] = []
+    loader = DataLoader(dataset, batch_size=max(1, min(16, spec.batch_size * 2)), shuffle=False)
+    n, done = len(dataset), 0
+    with torch.inference_mode():
+        for batch in loader:
+            logits = model(batch["images"].to(device), batch["intrinsics"].to(device), batch["extrinsics"].to(device))
+            # Probabilities in [0, 1] make torchmetrics threshold at 0.5 = logits > 0, never guess.
+            prob = torch.sigmoid(logits.float())
+            target = batch["bev"].to(device).long()
+            total_metric.update(prob, target)
+            for c, m in enumerate(metrics):
+                m.update(prob[:, c], target[:, c])
+            if len(kept) < keep:
+                kept.extend(list((prob[: keep - len(kept)] * 255).round().to(torch.uint8).cpu()))
+            done += len(target)
+            ctx.progress(done, n)
+    iou = {name: float(m.compute()) for name, m in zip(names, metrics)}
+    result = {"iou": float(total_metric.compute()), "iou_per_class": iou, "frames": n, "classes": list(names),
+              "calibration": "source" if calib_cams is not None else "own"}
+    (ctx.out / METRICS_FILE).write_text(json.dumps(result, indent=2))
+    torch.save({"prob": torch.stack(kept) if kept else torch.zeros(0), "index": list(range(len(kept)))},
+               ctx.out / EXAMPLES_FILE)
+    return result
+
+
+RUNNERS: dict[str, Callable[[StageContext], dict[str, Any]]] = {
+    "prepare": run_prepare,
+    "fit": run_fit,
+    "transform": run_transform,
+    "train": run_train,
+    "evaluate": run_evaluate,
+}
