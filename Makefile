@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/vrkit run $(RECIPE) --plan
+	$(BIN)/vrkit run $(RECIPE)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
