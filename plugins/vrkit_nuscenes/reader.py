@@ -15,6 +15,7 @@ Convention:
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import sys
@@ -29,6 +30,7 @@ import torch
 from vrkit.data.bev import BEVGrid
 from vrkit.data.boxes import Boxes3D
 from vrkit.data.frame import Frame
+from vrkit.data.sequence import LazyFrames
 from vrkit.errors import ConfigError, DataError, UnsupportedRigError, VrkitError
 from vrkit.geometry.transforms import invert_transform, make_transform, matrix_to_quaternion, quaternion_to_matrix, transform_points
 from vrkit.interfaces import DatasetAdapter
@@ -553,28 +555,20 @@ class NuScenesAdapter(DatasetAdapter):
         return torch.as_tensor(points_ref, dtype=torch.float32), torch.stack(depth)[:, None]
 
 
-class _Frames(Sequence):
+class _Frames(LazyFrames):
     """The lazy frames of one split: indexing reads one key frame's files."""
 
     def __init__(self, data: NuScenesAdapter, records: list[_Record], size: tuple[int, int] | None) -> None:
-        self._data, self._records, self._size = data, records, size
-
-    def __len__(self) -> int:
-        return len(self._records)
-
-    def __getitem__(self, index):
-        if isinstance(index, slice):
-            return [self[i] for i in range(*index.indices(len(self)))]
-        index = int(index)
-        if index < 0:
-            index += len(self)
-        if not 0 <= index < len(self):
-            raise IndexError(f"frame index {index} out of range for {len(self)} frames")
-        return self._data.read(self._records[index], self._size)
+        super().__init__(len(records), functools.partial(_read_record, data, records, size))
+        self._records = records
 
     def tokens(self) -> list[str]:
         """Tokens of the frames (samples; sample_data for sweeps), in order (no files are read)."""
         return [r.token for r in self._records]
+
+
+def _read_record(data: NuScenesAdapter, records: list[_Record], size: tuple[int, int] | None, index: int) -> Frame:
+    return data.read(records[index], size)
 
 
 def _slerp(R0: np.ndarray, R1: np.ndarray, alpha: float) -> np.ndarray:

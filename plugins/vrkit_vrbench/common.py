@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -13,6 +14,7 @@ import torch
 from vrkit.data.bev import BEVGrid
 from vrkit.data.boxes import Boxes3D
 from vrkit.data.frame import Frame
+from vrkit.data.sequence import LazyFrames
 from vrkit.errors import DataError
 
 __all__ = ["FrameEntry", "FrameList", "read_image", "image_size", "released_bev", "neighbour_map", "MISSING_LABELS"]
@@ -38,7 +40,7 @@ class FrameEntry:
     neighbours: Mapping[int, int] = field(default_factory=dict)
 
 
-class FrameList(Sequence):
+class FrameList(LazyFrames):
     """A lazy sequence of frames: ``len`` and indexing are cheap, ``[i]`` reads frame i.
 
     Args:
@@ -48,20 +50,11 @@ class FrameList(Sequence):
 
     def __init__(self, entries: Sequence[FrameEntry], read: Callable[[FrameEntry], Frame]):
         self.entries = tuple(entries)
-        self._read = read
+        super().__init__(len(self.entries), functools.partial(_read_entry, self.entries, read))
 
-    def __len__(self) -> int:
-        return len(self.entries)
 
-    def __getitem__(self, index):
-        if isinstance(index, slice):
-            return [self[i] for i in range(*index.indices(len(self)))]
-        if not isinstance(index, (int, np.integer)):
-            raise TypeError(f"frame index must be an integer, got {type(index).__name__}")
-        n = len(self.entries)
-        if not -n <= index < n:
-            raise IndexError(f"frame index {index} out of range for {n} frames")
-        return self._read(self.entries[int(index) % n])
+def _read_entry(entries: tuple[FrameEntry, ...], read: Callable[[FrameEntry], Frame], index: int) -> Frame:
+    return read(entries[index])
 
 
 def neighbour_map(indices: Sequence[int], start: int) -> list[dict[int, int]]:

@@ -9,6 +9,7 @@ really warps images.
 
 from __future__ import annotations
 
+import functools
 import math
 import zlib
 from typing import Any, Sequence
@@ -20,6 +21,7 @@ from torch import nn
 from vrkit.data.bev import BEVGrid
 from vrkit.data.boxes import Boxes3D
 from vrkit.data.frame import Frame
+from vrkit.data.sequence import LazyFrames
 from vrkit.errors import RigError
 from vrkit.interfaces import BEVModel, DatasetAdapter, ViewSynthesizer
 
@@ -195,7 +197,7 @@ class BoringDataset(DatasetAdapter):
 
     def frames(self, split: str, rig=None) -> Sequence[Frame]:
         self.check_split(split)
-        return _BoringFrames(self, split, self.check_rig(rig))
+        return LazyFrames(self.num_frames, functools.partial(self.frame, split, rig=self.check_rig(rig)))
 
     def frame(self, split: str, index: int, rig) -> Frame:
         gen = torch.Generator().manual_seed(self.seed * 1_000_003 + zlib.crc32(split.encode()) + index)
@@ -217,26 +219,6 @@ class BoringDataset(DatasetAdapter):
             images=images.clamp(0, 1), rig=rig, boxes=boxes, ego_pose=pose, scene=f"boring-{split}",
             timestamp=0.5 * index, token=f"boring-{split}-{index:03d}", neighbours=neighbours,
         )
-
-
-class _BoringFrames(Sequence[Frame]):
-    """The lazy frame sequence of one split: building it is free, indexing renders one frame."""
-
-    def __init__(self, dataset: BoringDataset, split: str, rig) -> None:
-        self._dataset, self._split, self._rig = dataset, split, rig
-
-    def __len__(self) -> int:
-        return self._dataset.num_frames
-
-    def __getitem__(self, index):
-        if isinstance(index, slice):
-            return [self[i] for i in range(*index.indices(len(self)))]
-        index = int(index)
-        if index < 0:
-            index += len(self)
-        if not 0 <= index < len(self):
-            raise IndexError(f"frame index {index} out of range for {len(self)} frames")
-        return self._dataset.frame(self._split, index, self._rig)
 
 
 def boring_frame(index: int = 0, *, split: str = "train", seed: int = 0, rig=None) -> Frame:

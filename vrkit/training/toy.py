@@ -13,6 +13,7 @@ pixels it would cover unoccluded).
 
 from __future__ import annotations
 
+import functools
 import math
 import zlib
 from typing import Any, Sequence
@@ -23,6 +24,7 @@ import torch
 
 from vrkit.data.boxes import Boxes3D
 from vrkit.data.frame import Frame
+from vrkit.data.sequence import LazyFrames
 from vrkit.interfaces import DatasetAdapter
 from vrkit.rig import RigSpec, preset
 
@@ -134,21 +136,6 @@ def render_toy_frame(rig: RigSpec, boxes: Boxes3D, colours: np.ndarray, *, road_
     return Frame(images=torch.stack(images).clamp(0, 1), rig=rig, boxes=kept, token=token)
 
 
-class _ToyFrames(Sequence):
-    def __init__(self, world: "ToyBoxWorld", split: str, rig: RigSpec):
-        self.world, self.split, self.rig = world, split, rig
-
-    def __len__(self) -> int:
-        return self.world.num_frames
-
-    def __getitem__(self, index: int) -> Frame:
-        if isinstance(index, slice):
-            return [self[i] for i in range(*index.indices(len(self)))]
-        if not -len(self) <= index < len(self):
-            raise IndexError(f"frame {index} of {len(self)}")
-        return self.world.frame(self.split, index % len(self), self.rig)
-
-
 class ToyBoxWorld(DatasetAdapter):
     """Random scenes of box cars on a road, rendered through any pinhole rig.
 
@@ -180,7 +167,7 @@ class ToyBoxWorld(DatasetAdapter):
 
     def frames(self, split: str, rig: RigSpec | None = None) -> Sequence[Frame]:
         self.check_split(split)
-        return _ToyFrames(self, split, self.check_rig(rig))
+        return LazyFrames(self.num_frames, functools.partial(self.frame, split, rig=self.check_rig(rig)))
 
     def scene(self, split: str, index: int) -> tuple[Boxes3D, np.ndarray]:
         """The boxes (ego frame) and colours of scene ``index`` of ``split``."""
