@@ -5,6 +5,7 @@ user's cache would let one run's leftovers hide a bug (or a slow path) in the ne
 """
 
 import pytest
+import torch
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -13,3 +14,12 @@ def _isolated_vrkit_cache(tmp_path_factory):
     mp.setenv("VRKIT_CACHE", str(tmp_path_factory.mktemp("vrkit-cache")))
     yield
     mp.undo()
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Tiny tensors gain nothing from threads, and on a shared CPU oversubscription costs ~10x."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -9,7 +9,6 @@ from importlib.metadata import EntryPoint
 from pathlib import Path
 
 import pytest
-import torch
 
 from vrkit import registry as registry_module
 from vrkit.cli import plugins as plugins_cli
@@ -21,13 +20,8 @@ from vrkit.testing.boring import BoringBEVModel, BoringDataset, BoringSynthesize
 GRID = BEVGrid(x=(-8.0, 8.0), y=(-8.0, 8.0), resolution=1.0)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """Tiny tensors gain nothing from threads, and on a shared CPU oversubscription costs ~10x."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+# Tiny tensors: one torch thread per module (see conftest.py).
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def ep(name: str, value: str, kind: str = "bev_models") -> EntryPoint:

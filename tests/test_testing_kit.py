@@ -33,13 +33,8 @@ from vrkit.testing import dataset as dataset_checks
 from vrkit.testing import synthesizer as synth_checks
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """Tiny tensors gain nothing from threads, and on a shared CPU oversubscription costs ~10x."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+# Tiny tensors: one torch thread per module (see conftest.py).
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # -- the boring plugins pass everything, through the public third-party recipe ----------------------

@@ -21,13 +21,8 @@ from vrkit.testing import bev_inputs, check_plugin
 GRID = BEVGrid(x=(-8.0, 8.0), y=(-8.0, 8.0), resolution=1.0)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """Tiny tensors gain nothing from threads, and on a shared CPU oversubscription costs ~10x."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+# Tiny tensors: one torch thread per module (see conftest.py).
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_listed_by_vrkit_plugins_in_a_fresh_process(third_party_plugin):
