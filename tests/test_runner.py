@@ -207,7 +207,7 @@ def test_only_needs_finished_dependencies(recipe_file, tmp_path):
 
 
 def test_a_target_rig_recorded_data_cannot_produce_is_one_clear_error(recipe_file, tmp_path):
-    with pytest.raises(ConfigError, match="oracle needs frames rendered"):  # refused before anything runs
+    with pytest.raises(ConfigError, match="oracle needs training frames"):  # refused before anything runs
         load(recipe_file, ["data.adapter=recorded"])
     out = tmp_path / "out"
     recipe, plan = load(recipe_file, ["data.adapter=recorded", "experiments=[{kind: source}]"])

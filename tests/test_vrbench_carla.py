@@ -265,3 +265,33 @@ def test_missing_calibration_file(tmp_path):
     (root / "nusccalib.json").unlink()
     with pytest.raises(DataError, match="nusccalib.json not found"):
         VRBenchAdapter(root=root).source_rig()
+
+
+def test_paper_recipe_runs_source_and_oracles_on_a_tiny_tree(tmp_path, one_torch_thread):
+    """carla_sweeps end to end: oracles train on each viewpoint's own Town03 frames, with the
+    calibration of the data (not the preset the recipe names the viewpoint with)."""
+    from vrkit.recipes import build_plan
+    from vrkit.runner import execute, stage_folders
+    from vrkit.runner.data import load_prepared
+
+    root = write_carla_tree(tmp_path / "carla", viewpoints=("pitch0", "pitch-4", "height15"), frames=2, size=(32, 24))
+    recipe = load_recipe(RECIPE, [
+        f"data.options.root={root}", "rigs.targets=[{name: pitch-4, perturb: {pitch: -4}}, {name: height15, perturb: {height: 0.381}}]",
+        "model.options={stride: 8, depth: [2.0, 18.0, 4.0], channels: 8, bev_channels: 8}", "train.image_size=[32, 24]",
+        "train.max_steps=2", "train.batch_size=2", "train.augment=false", "trainer.enable_progress_bar=false",
+        "trainer.accelerator=cpu", "outputs.plots=false", "outputs.html=false"])
+    plan = build_plan(recipe)
+    assert {"train/oracle/pitch-4", "train/oracle/height15"} <= set(plan.ids)
+    execute(plan, recipe, tmp_path / "out", quiet=True)
+    folders = stage_folders(plan, tmp_path / "out")
+    data = VRBenchAdapter(root=root)
+    for name in ("pitch-4", "height15"):
+        prepared = load_prepared(folders[f"prepare/{name}/train"])
+        cam = data.viewpoints()[name].cameras[0]
+        exact = torch.as_tensor(np.asarray(cam.sensor_to_ego))
+        assert torch.allclose(prepared["extrinsics"][0, 0], exact.to(torch.float64), atol=1e-9), name
+        # The data's square-pixel intrinsics, not the recipe's preset rescaled (fy would be 33.8).
+        assert torch.allclose(prepared["intrinsics"][0, 0], torch.as_tensor(np.asarray(cam.intrinsics)), atol=1e-6), name
+    rows = json.loads((tmp_path / "out" / "results.json").read_text())["results"]
+    assert {(r["kind"], r["rig"]) for r in rows} == {("source", "source"), ("source", "pitch-4"), ("source", "height15"),
+                                                   ("oracle", "pitch-4"), ("oracle", "height15")}

@@ -10,7 +10,7 @@ import torch
 
 from vrkit.errors import DataError, UnsupportedRigError
 from vrkit.geometry.transforms import OPENCV_TO_EGO, rotation_x, rotation_y
-from vrkit.recipes import load_recipe
+from vrkit.recipes import build_plan, load_recipe
 from vrkit.rig import PinholeModel
 from vrkit.testing import check_dataset_adapter
 from vrkit_vrbench import VRBenchAdapter
@@ -124,8 +124,20 @@ def test_raw_ftheta_images_are_rectified_to_the_50_degree_pinhole(tmp_path):
 
 
 def test_recipe_validates_and_its_targets_match_the_data(tmp_path):
-    recipe = load_recipe(RECIPE, [f"data.options.root={tmp_path}"])
     root = write_drivesim_tree(tmp_path / "ds", indices=(0, 2, 3, 6, 7, 8, 10), frames=1, size=(16, 9))
+    recipe = load_recipe(RECIPE, [f"data.options.root={tmp_path}", f"data.test.options.root={root}"])
+    # Real-to-sim: the source model trains on nuScenes-format data; every test set is DRIVE Sim's.
+    plan = build_plan(recipe)
+    adapters = {s.id: s.inputs["adapter"].name for s in plan.of_kind("prepare")}
+    assert adapters.pop("prepare/source/train") == "nuscenes"
+    assert adapters.pop("prepare/source/test_train_data") == "nuscenes"
+    assert set(adapters.values()) == {"vrbench"} and len(adapters) == 7
+    # A model trained elsewhere is evaluated without training data.
+    ckpt = tmp_path / "cvt.pt"
+    ckpt.write_bytes(b"weights")
+    evaluate = load_recipe(RECIPE, [f"data.test.options.root={root}", f"model.checkpoint={ckpt}", "train.max_steps=0",
+                                    "experiments=[{kind: source}, {kind: source_star}]"])
+    assert not any(s.id == "prepare/source/train" for s in build_plan(evaluate))
     data = VRBenchAdapter(root=root)
     assert data.resolve_rig(recipe.source_rig) is data.source_rig()
     assert [data.resolve_rig(t).name for t in recipe.targets] == [vp(i) for i in (8, 7, 10, 2, 3, 6)]

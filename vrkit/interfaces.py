@@ -29,11 +29,15 @@ class DatasetAdapter(ABC):
     Subclasses take their options as keyword arguments (the recipe's ``data.options``).
     A *renderable* adapter (``renders_any_rig = True``) can produce frames from any rig, which the
     oracle experiment and rendered test sets need; a recorded one serves only its own rig and
-    raises :class:`~vrkit.errors.UnsupportedRigError` for others.
+    raises :class:`~vrkit.errors.UnsupportedRigError` for others. A recorded data set of several
+    viewpoints (``serves_named_rigs = True``, e.g. the paper's benchmark folders) serves each of
+    them: :meth:`check_rig` resolves a target by name to the data's exact calibration.
     """
 
     #: True when ``frames(split, rig)`` accepts any rig, not just :meth:`source_rig`.
     renders_any_rig: ClassVar[bool] = False
+    #: True when ``check_rig`` resolves named rigs other than the source to recorded viewpoints.
+    serves_named_rigs: ClassVar[bool] = False
 
     @classmethod
     def example_options(cls) -> dict[str, Any]:
@@ -62,7 +66,11 @@ class DatasetAdapter(ABC):
             raise ConfigError(f"unknown split {split!r}; this data set has {list(self.splits())}", key="split")
 
     def check_rig(self, rig: RigSpec | None) -> RigSpec:
-        """Resolve ``rig`` and refuse a foreign one if this adapter cannot render it."""
+        """The rig frames of ``rig`` are served with (exact calibration); refuse one this adapter cannot serve.
+
+        Raises:
+            UnsupportedRigError: a recorded adapter was asked for a rig it has no data of.
+        """
         source = self.source_rig()
         if rig is None or rig == source:
             return source

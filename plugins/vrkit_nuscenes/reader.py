@@ -159,6 +159,8 @@ class NuScenesAdapter(DatasetAdapter):
         skip_bad_frames: bool = False,
         sweeps: bool = False,
     ) -> None:
+        if root is None or not str(root):
+            raise ConfigError("expected the path of a nuScenes-format data set (the folder holding the version folder)", key="root")
         self.root = Path(root).expanduser()
         if not self.root.is_dir():
             raise DataError(f"nuScenes data root not found: {self.root}")

@@ -82,6 +82,7 @@ class VRBenchAdapter(DatasetAdapter):
     """
 
     renders_any_rig = False
+    serves_named_rigs = True  # every viewpoint folder is a named rig (oracles train on its frames)
 
     def __init__(
         self,

@@ -1,5 +1,11 @@
 # The paper's Figure 3 on its released CARLA data: train a BEV model on the source rig (pitch0,
-# nuScenes CAM_FRONT calibration, Town03) and evaluate it on every viewpoint's Town05 test set.
+# nuScenes CAM_FRONT calibration, Town03) and evaluate it on every viewpoint's Town05 test set,
+# beside an oracle per viewpoint trained on that viewpoint's own Town03 frames (36 models: pick
+# some with --set 'experiments[1].targets=[pitch-8, pitch8]' on a small budget).
+#
+# Evaluate a model trained elsewhere instead (a vrkit model.pt or a Lightning .ckpt of BEVTask):
+#   --set model.checkpoint=PATH --set train.max_steps=0 --set 'experiments=[{kind: source}]'
+
 #
 #   vrkit run recipes/paper/carla_sweeps.yaml --set data.options.root=/data/vrbench/carla
 #   vrkit run recipes/paper/carla_sweeps.yaml --plan --set data.options.root=/data/vrbench/carla
@@ -90,9 +96,7 @@ train:
 
 experiments:
   - {kind: source}               # Figure 3's "source": trained on pitch0, tested on every viewpoint
-  # Figure 3's "oracle" (trained on each target's own Town03 frames) needs the recipe loader to
-  # accept oracles on recorded data that serves the target rigs; see docs/vrbench.md. Then:
-  # - {kind: oracle}
+  - {kind: oracle}               # Figure 3's "oracle": trained on each viewpoint's own Town03 frames
 
 trainer:
   accelerator: auto

@@ -1,36 +1,49 @@
-# The paper's Table 1 setting on its released DRIVE Sim data: a CVT model evaluated on the
-# default front-camera viewpoint and on the six target viewpoints of Table 1, with the Source,
-# Source* and extrinsic-augmentation baselines and an NVS column.
+# The paper's Table 1 setting on its released DRIVE Sim data: a CVT model trained on real data
+# and evaluated on the default front-camera viewpoint and on the six target viewpoints of
+# Table 1, with the Source, Source* and extrinsic-augmentation baselines and an NVS column.
 #
-#   vrkit run recipes/paper/drivesim_table1.yaml --set data.options.root=/data/DRIVESim_datasets
-#   vrkit run recipes/paper/drivesim_table1.yaml --plan --set data.options.root=/data/DRIVESim_datasets
+#   vrkit run recipes/paper/drivesim_table1.yaml --set data.options.root=/data/nuscenes \
+#       --set data.options.version=v1.0-trainval --set data.test.options.root=/data/DRIVESim_datasets
 #
-# ROOT is the release's DRIVESim_datasets folder (frames/, sql_template/); the shipped
-# rgb_jpeg_rectified images are used, or the raw f-theta ones are rectified to 50 degrees on the
-# fly (data.options.images: raw). Conventions and layout: docs/vrbench.md.
+# The paper trains on 30k real images of an internal rig; here the real training data is any
+# nuScenes-format data set (data.options). DRIVE Sim (data.test; the release's DRIVESim_datasets
+# folder with frames/ and sql_template/) is test only. The report's "Domain gap" section gives
+# the source model on the training data's own validation split beside DRIVE Sim's source
+# viewpoint. The shipped rgb_jpeg_rectified images are used, or the raw f-theta ones are
+# rectified to 50 degrees on the fly (data.test.options.images: raw). Layout: docs/vrbench.md.
 #
-# DRIVE Sim is TEST ONLY. In the paper the model is trained on 30k real images of an internal
-# rig; vrkit recipes cannot yet evaluate a model trained elsewhere (a checkpoint) or take their
-# training frames from another adapter (see docs/vrbench.md). Until they can, this recipe trains
-# on the source viewpoint's own frames (train_split: test), i.e. the paper's train-and-test-in-sim
-# reference (35.4% IoU on average in its section 6), which shares scenes with every test set.
-# Read its Source column as an in-domain upper bound, not as Table 1's real-to-sim numbers.
+# A model trained elsewhere (a vrkit model.pt, a Lightning .ckpt of BEVTask, a state dict) is
+# evaluated as it is, without any training data:
+#   vrkit run recipes/paper/drivesim_table1.yaml --set data.test.options.root=/data/DRIVESim_datasets \
+#       --set data.options.root=/data/nuscenes --set model.checkpoint=cvt.ckpt --set train.max_steps=0 \
+#       --set 'experiments=[{kind: source}, {kind: source_star}]'
+# (data.options.root is still named: Source* passes the training rig's calibration.)
 #
 # Targets are named after the viewpoint folders; deltas are vrkit's (pitch + looks up, metres).
 # The release's table lists viewpoints 7 and 8 as "+5" and "+10" DriveWorks pitch, which looks
 # DOWN (README: "-5 / -10 degrees, looking downwards"); the adapter refuses a target whose sign
-# disagrees with the data.
+# disagrees with the data. Every test set, and the synthesizer's target, takes the data's own
+# calibration of its viewpoint.
 
 name: drivesim_table1
 seed: 0
 
 data:
-  adapter: vrbench
+  adapter: nuscenes              # the real training data
   options:
     root: null                   # required: --set data.options.root=PATH
-    layout: drivesim
-  train_split: test              # DRIVE Sim has no training split: see above
-  test_split: test
+    version: v1.0-trainval
+    cameras: [CAM_FRONT]
+    bev: cvt                     # CVT's vehicle definition
+    lidar: false
+  train_split: train
+  test_split: val
+  test:
+    adapter: vrbench
+    options:
+      root: null                 # required: --set data.test.options.root=PATH
+      layout: drivesim
+    split: test
 
 rigs:
   # Names the source viewpoint (idx 0); frames carry the rectified 50-degree pinhole and the

@@ -8,7 +8,7 @@ Example:
 
 from vrkit.recipes.loader import apply_override, deep_merge, load_recipe, parse_override, read_recipe
 from vrkit.recipes.plan import PLAN_FORMAT, STAGE_KINDS, Plan, Stage, build_plan
-from vrkit.recipes.recipe import SOURCE, DataSpec, Experiment, OutputsSpec, PluginRef, Recipe, TrainSpec
+from vrkit.recipes.recipe import SOURCE, Checkpoint, DataSpec, EvalDataSpec, Experiment, OutputsSpec, PluginRef, Recipe, TrainSpec
 from vrkit.recipes.schema import RECIPE, schema_reference
 
 __all__ = [
@@ -25,6 +25,8 @@ __all__ = [
     "Recipe",
     "PluginRef",
     "DataSpec",
+    "EvalDataSpec",
+    "Checkpoint",
     "Experiment",
     "TrainSpec",
     "OutputsSpec",

@@ -19,6 +19,7 @@ from __future__ import annotations
 import ast
 import copy
 import functools
+import hashlib
 import importlib.util
 import math
 import re
@@ -29,7 +30,7 @@ import yaml
 
 from vrkit.data.bev import BEVGrid
 from vrkit.errors import ConfigError, PluginError, VrkitError
-from vrkit.recipes.recipe import SOURCE, DataSpec, Experiment, OutputsSpec, PluginRef, Recipe, TrainSpec
+from vrkit.recipes.recipe import SOURCE, Checkpoint, DataSpec, EvalDataSpec, Experiment, OutputsSpec, PluginRef, Recipe, TrainSpec
 from vrkit.recipes.schema import RECIPE, ROTATION_DELTAS, TRAIN, Context, closest, format_path
 
 __all__ = ["load_recipe", "read_recipe", "parse_override", "apply_override", "deep_merge", "OVERRIDE_FILE"]
@@ -138,7 +139,11 @@ def _looks_like_path(value: Any) -> bool:
 
 
 def _absolute_paths(data: dict, base: Path) -> None:
-    """Rig files are relative to the recipe that names them, also after an include."""
+    """Rig files and the model checkpoint are relative to the recipe that names them, also after an include."""
+    model = data.get("model")
+    if isinstance(model, dict) and isinstance(model.get("checkpoint"), str):
+        ckpt = Path(model["checkpoint"]).expanduser()
+        model["checkpoint"] = str(ckpt if ckpt.is_absolute() else (base / ckpt).resolve())
     rigs = data.get("rigs")
     if not isinstance(rigs, dict):
         return
@@ -292,6 +297,13 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
 
     data = cfg["data"]
     adapter = _plugin(registry, "datasets", data["adapter"], data["options"], ctx, ("data", "adapter"), ("data", "options"))
+    eval_data = None
+    if data["test"] is not None:
+        t = data["test"]
+        eval_data = EvalDataSpec(
+            _plugin(registry, "datasets", t["adapter"], t["options"], ctx, ("data", "test", "adapter"), ("data", "test", "options")),
+            t["split"], t["train_split"])
+    data_spec = DataSpec(adapter, data["train_split"], data["test_split"], eval_data)
     model = _plugin(registry, "bev_models", cfg["model"]["name"], cfg["model"]["options"], ctx, ("model", "name"),
                     ("model", "options"), runner_args=("grid",))
     synths = {
@@ -301,16 +313,18 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
     }
     train = _train_spec(cfg["train"])
     _check_stride(model, train, source, targets, ctx, ("train", "image_size"))
-    experiments = _build_experiments(cfg, source, targets, synths, adapter, ctx)
+    experiments = _build_experiments(cfg, source, targets, synths, data_spec.adapter_for("eval"), ctx)
     for i, exp in enumerate(experiments):
         if exp.train != train:
             _check_stride(model, exp.train, source, targets, ctx, ("experiments", i, "train", "image_size"))
+    checkpoint = _checkpoint(cfg["model"]["checkpoint"], ctx)
+    _check_steps(cfg, experiments, checkpoint, ctx)
     _check_trainer(cfg["trainer"], ctx)
     outputs = OutputsSpec(dir=Path(cfg["outputs"]["dir"]), **{k: v for k, v in cfg["outputs"].items() if k != "dir"})
     return Recipe(
         name=cfg["name"],
         seed=cfg["seed"],
-        data=DataSpec(adapter, data["train_split"], data["test_split"]),
+        data=data_spec,
         source_rig=source,
         targets=tuple(targets),
         grid=grid,
@@ -320,9 +334,41 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
         train=train,
         trainer=dict(cfg["trainer"]),
         outputs=outputs,
+        checkpoint=checkpoint,
         path=path,
         config=cfg,
     )
+
+
+def _checkpoint(value: str | None, ctx: Context) -> Checkpoint | None:
+    if value is None:
+        return None
+    path = Path(value).expanduser().resolve()
+    digest = hashlib.sha256()
+    try:
+        with path.open("rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+    except IsADirectoryError:
+        raise ctx.error(("model", "checkpoint"), f"{str(path)!r} is a folder; expected a weights file (model.pt or .ckpt)") from None
+    except OSError as err:
+        raise ctx.error(("model", "checkpoint"), f"cannot read {str(path)!r}: {err.strerror}") from None
+    return Checkpoint(path, digest.hexdigest())
+
+
+def _check_steps(cfg: dict, experiments: Sequence[Experiment], checkpoint: Checkpoint | None, ctx: Context) -> None:
+    """``max_steps: 0`` evaluates a checkpoint as it is: only meaningful with one, and only for models
+    that need no training of their own (source, source_star)."""
+    for i, exp in enumerate(experiments):
+        if exp.train is None or exp.train.max_steps > 0:
+            continue
+        own = cfg["experiments"][i]["train"].get("max_steps") is not None
+        where = ("experiments", i, "train", "max_steps") if own else ("train", "max_steps")
+        if checkpoint is None:
+            raise ctx.error(where, "0 steps trains nothing; set model.checkpoint to evaluate a trained model, or give steps")
+        if exp.kind not in ("source", "source_star"):
+            raise ctx.error(where, f"experiment {exp.name!r} ({exp.kind}) must train to differ from the checkpoint; "
+                            f"give it steps with experiments[{i}].train.max_steps")
 
 
 def _train_spec(cfg: Mapping[str, Any]) -> TrainSpec:
@@ -468,9 +514,10 @@ def _build_experiments(cfg: dict, source, targets: list, synths: dict, adapter: 
                 if rig.camera_names != source.camera_names:
                     raise ctx.error((*where, "targets"), f"{kind} needs target rigs with the source's cameras "
                                     f"{list(source.camera_names)}; {t!r} has {list(rig.camera_names)}")
-        if kind == "oracle" and adapter.cls is not None and not getattr(adapter.cls, "renders_any_rig", False):
-            raise ctx.error((*where, "kind"), f"oracle needs frames rendered from each target rig, and the data adapter "
-                            f"{adapter.name!r} serves only its recorded rig (renders_any_rig is false)")
+        if kind == "oracle" and adapter.cls is not None and not (
+                getattr(adapter.cls, "renders_any_rig", False) or getattr(adapter.cls, "serves_named_rigs", False)):
+            raise ctx.error((*where, "kind"), f"oracle needs training frames of each target rig, and the data adapter "
+                            f"{adapter.name!r} serves only its recorded rig (neither renders_any_rig nor serves_named_rigs)")
         bounds = None
         if kind == "extrinsic_aug":
             rel = [_relative(targets[names.index(n)], source) for n in chosen]

@@ -7,7 +7,9 @@ kind       one per                                              inputs hashed in
 ========== ==================================================== ===============================
 prepare    split and rig: the source train and test sets, each  adapter (name, options, version),
            target's test set, each target's train set when an   split name, the rig's cameras
-           oracle trains on it
+           oracle trains on it (test and oracle sets from
+           ``data.test`` when set, plus the training data's
+           own test split for the domain gap)
 fit        synthesizer whose class sets ``requires_fit``        synthesizer, seed, trainer
 transform  synthesizer, target (or a multi-rig set), fraction   synthesizer, target cameras,
                                                                 fraction, seed
@@ -37,9 +39,13 @@ from vrkit.cache import stable_hash
 from vrkit.errors import ConfigError
 from vrkit.recipes.recipe import SOURCE, Experiment, Recipe
 
-__all__ = ["Stage", "Plan", "build_plan", "STAGE_KINDS", "PLAN_FORMAT"]
+__all__ = ["Stage", "Plan", "build_plan", "STAGE_KINDS", "PLAN_FORMAT", "TRAIN_DATA"]
 
 STAGE_KINDS = ("prepare", "fit", "transform", "train", "evaluate", "report")
+
+#: The rig label of the source model's evaluation on the training data's own test split (only
+#: with ``data.test``): set beside the evaluation data's source column, it shows the domain gap.
+TRAIN_DATA = "source@train_data"
 
 #: Bumped when the meaning of a stage's inputs changes, so old outputs are not reused.
 PLAN_FORMAT = 1
@@ -217,16 +223,25 @@ class _Builder:
 
     # -- stage factories --------------------------------------------------------------------
 
-    def prepare(self, label: str, role: str) -> str:
+    def prepare(self, label: str, role: str, domain: str | None = None) -> str:
+        """Frames of rig ``label`` for ``role`` (``train`` or ``test``).
+
+        The source model trains on the training data; every test set and every oracle's training
+        set come from the evaluation data (``data.test``, which defaults to the training data).
+        ``domain="train"`` for a test set asks for the training data's own test split instead.
+        """
         r = self.recipe
-        split = r.data.train_split if role == "train" else r.data.test_split
+        if domain is None:
+            domain = "train" if (label == SOURCE and role == "train") else "eval"
+        adapter, split = r.data.adapter_for(domain), r.data.split_for(domain, role)
+        suffix = "_train_data" if (domain == "train" and role == "test" and r.data.cross_domain) else ""
         rig = r.rig(label)
         return self.add(
-            f"prepare/{label}/{role}",
+            f"prepare/{label}/{role}{suffix}",
             "prepare",
             (),
-            {"adapter": r.data.adapter, "split": split, "cameras": _cameras(rig)},
-            {"rig": label, "role": role, "split": split},
+            {"adapter": adapter, "split": split, "cameras": _cameras(rig)},
+            {"rig": label, "role": role, "split": split, "domain": domain},
         )
 
     def fit(self, synth: str) -> str | None:
@@ -266,26 +281,34 @@ class _Builder:
         spec = exp.train or r.train
         train = {k: v for k, v in spec.to_dict().items() if k not in _NOT_RESULTS["train"]}
         inputs = {"model": r.model, "grid": r.grid, "train": train, "trainer": _trainer(r), "seed": r.seed, **mode}
+        if r.checkpoint is not None:  # by content: a moved file is the same model, an overwritten one is not
+            inputs["checkpoint"] = r.checkpoint.sha256
         return self.add(stage_id, "train", deps, inputs, info)
 
     def evaluate(self, stage_id: str, model: str, label: str, exp: Experiment, *, calibration: str | None = None,
-                 fraction: float | None = None) -> str:
+                 fraction: float | None = None, domain: str | None = None) -> str:
         r = self.recipe
         inputs = {"calibration": None if calibration is None else _cameras(r.rig(calibration))}
-        info = {"experiment": exp.name, "kind": exp.kind, "rig": label, "deltas": r.deltas(label),
-                "fraction": fraction, "model": model}
-        return self.add(stage_id, "evaluate", (model, self.prepare(label, "test")), inputs, info)
+        info = {"experiment": exp.name, "kind": exp.kind, "rig": TRAIN_DATA if domain == "train" else label,
+                "deltas": r.deltas(label), "fraction": fraction, "model": model}
+        return self.add(stage_id, "evaluate", (model, self.prepare(label, "test", domain)), inputs, info)
 
     # -- experiments ------------------------------------------------------------------------
 
     def experiment(self, exp: Experiment) -> list[str]:
         """Add the stages of one experiment; return its evaluate stage ids."""
-        source_train = self.prepare(SOURCE, "train")
+        source_train = f"prepare/{SOURCE}/train"
         info = {"experiment": exp.name, "kind": exp.kind}
+        if exp.kind != "oracle" and (exp.train or self.recipe.train).max_steps > 0:
+            source_train = self.prepare(SOURCE, "train")
         evals = []
         if exp.kind in ("source", "source_star"):
-            model = self.train(f"train/{exp.name}", exp, [source_train], {"mode": "source"}, info)
+            # A checkpoint evaluated as it is (max_steps 0) needs no training frames.
+            trains = (exp.train or self.recipe.train).max_steps > 0
+            model = self.train(f"train/{exp.name}", exp, [source_train] if trains else [], {"mode": "source"}, info)
             if exp.kind == "source":
+                if self.recipe.data.cross_domain:  # the same model on its own kind of data: the domain gap
+                    evals.append(self.evaluate(f"evaluate/{exp.name}/{TRAIN_DATA}", model, SOURCE, exp, domain="train"))
                 for label in (SOURCE, *exp.targets):
                     evals.append(self.evaluate(f"evaluate/{exp.name}/{label}", model, label, exp))
             else:
@@ -334,7 +357,6 @@ def build_plan(recipe: Recipe) -> Plan:
         8 stages: 3 prepare, 0 fit, 0 transform, 2 train, 4 evaluate, 1 report
     """
     b = _Builder(recipe)
-    b.prepare(SOURCE, "train")
     evals: list[str] = []
     for exp in recipe.experiments:
         evals.extend(b.experiment(exp))

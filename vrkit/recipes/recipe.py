@@ -18,7 +18,7 @@ from vrkit.cache import stable_hash
 from vrkit.data.bev import BEVGrid
 from vrkit.errors import ConfigError
 
-__all__ = ["PluginRef", "DataSpec", "Experiment", "TrainSpec", "OutputsSpec", "Recipe", "SOURCE"]
+__all__ = ["PluginRef", "DataSpec", "EvalDataSpec", "Checkpoint", "Experiment", "TrainSpec", "OutputsSpec", "Recipe", "SOURCE"]
 
 #: The label of the source rig in stage ids and results; no target may use it.
 SOURCE = "source"
@@ -58,14 +58,53 @@ class PluginRef:
 
 
 @dataclass(frozen=True)
+class EvalDataSpec:
+    """``data.test``: the data set models are evaluated on when it is not the one they train on."""
+
+    adapter: PluginRef
+    split: str = "test"
+    train_split: str = "train"
+
+
+@dataclass(frozen=True)
 class DataSpec:
+    """Where frames come from: ``adapter`` for training; ``test`` (if set) for evaluation and oracles.
+
+    Without ``test``, everything comes from ``adapter``: training from ``train_split``, evaluation
+    from ``test_split``, oracles from the targets' ``train_split``.
+    """
+
     adapter: PluginRef
     train_split: str = "train"
     test_split: str = "test"
+    test: EvalDataSpec | None = None
 
     @property
     def options(self) -> dict[str, Any]:
         return self.adapter.options
+
+    @property
+    def cross_domain(self) -> bool:
+        """True when models are evaluated on another data set than they train on."""
+        return self.test is not None
+
+    def adapter_for(self, domain: str) -> PluginRef:
+        """The adapter of ``domain``: ``"train"`` (what the source model trains on) or ``"eval"``."""
+        return self.test.adapter if domain == "eval" and self.test is not None else self.adapter
+
+    def split_for(self, domain: str, role: str) -> str:
+        """The split of ``role`` (``"train"`` or ``"test"``) in ``domain``."""
+        if domain == "eval" and self.test is not None:
+            return self.test.train_split if role == "train" else self.test.split
+        return self.train_split if role == "train" else self.test_split
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """``model.checkpoint``: a weights file and the SHA-256 of its bytes (what stage keys hash)."""
+
+    path: Path
+    sha256: str
 
 
 @dataclass(frozen=True)
@@ -159,6 +198,7 @@ class Recipe:
     train: TrainSpec
     trainer: dict[str, Any]
     outputs: OutputsSpec
+    checkpoint: Checkpoint | None = None
     path: Path | None = None
     config: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 

@@ -416,7 +416,7 @@ TRAIN = Section(
         "schedule": Field(Str(choices=("constant", "cosine", "onecycle")), "cosine", "learning-rate schedule"),
         "loss": Field(Str(choices=("bce", "focal")), "bce", "per-cell loss on the BEV logits"),
         "pos_weight": Field(Float(min=0, min_open=True), 2.0, "weight of positive cells in the loss"),
-        "max_steps": Field(Int(min=1), 1000, "optimisation steps per model"),
+        "max_steps": Field(Int(min=0), 1000, "optimisation steps per model (0: evaluate model.checkpoint untrained)"),
         "num_workers": Field(Int(min=0), 0, "data-loader worker processes"),
         "image_size": Field(
             ListOf(Int(min=1), length=2),
@@ -510,7 +510,21 @@ RECIPE = Section(
                     "adapter": Field(Str(), REQUIRED, "registered name of a 'datasets' plugin, e.g. procedural"),
                     "options": _options,
                     "train_split": Field(Str(), "train", "split used for training"),
-                    "test_split": Field(Str(), "test", "split used for evaluation"),
+                    "test_split": Field(Str(), "test", "split used for evaluation (unless data.test is set)"),
+                    "test": Field(
+                        Section(
+                            {
+                                "adapter": Field(Str(), REQUIRED, "registered name of a 'datasets' plugin, e.g. procedural"),
+                                "options": _options,
+                                "split": Field(Str(), "test", "split the models are evaluated on"),
+                                "train_split": Field(Str(), "train", "split oracles train on (the target rigs' frames of this data)"),
+                            },
+                        ),
+                        None,
+                        "evaluate on another data set than the one trained on (the paper trains on real data and "
+                        "tests in simulation); it must serve the source and target rigs, and the report states the "
+                        "domain gap",
+                    ),
                 },
             ),
             REQUIRED,
@@ -553,7 +567,22 @@ RECIPE = Section(
             {},
             "the bird's-eye-view grid the model predicts",
         ),
-        "model": Field(_plugin("bev_models", "the BEV segmentation model"), REQUIRED, "the BEV model to train"),
+        "model": Field(
+            Section(
+                {
+                    **_plugin("bev_models", "").fields,
+                    "checkpoint": Field(
+                        Str(),
+                        None,
+                        "weights to start from: a vrkit model.pt, a Lightning .ckpt of a BEVTask or a plain state "
+                        "dict; with train.max_steps: 0 the model is evaluated as it is",
+                    ),
+                },
+                help="the BEV segmentation model",
+            ),
+            REQUIRED,
+            "the BEV model to train",
+        ),
         "synthesizers": Field(
             MapOf(_plugin("synthesizers", "a view synthesizer"), safe_keys=True),
             {},

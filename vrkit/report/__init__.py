@@ -26,6 +26,7 @@ import torch
 
 from vrkit.cache import atomic_write_bytes, atomic_write_text
 from vrkit.recipes import SOURCE, Recipe, build_plan
+from vrkit.recipes.plan import TRAIN_DATA
 from vrkit.recipes.schema import DELTA_NAMES
 from vrkit.report.figures import bev_picture, camera_picture, delta_plot, example_row, png
 from vrkit.report.tables import make_rows, markdown_table, rows_to_csv, rows_to_json
@@ -162,7 +163,7 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
     """
     out = Path(out)
     found = collect(recipe, out)
-    rig_order = [SOURCE, *recipe.target_names]
+    rig_order = [TRAIN_DATA, SOURCE, *recipe.target_names] if recipe.data.cross_domain else [SOURCE, *recipe.target_names]
     rows = make_rows([(s.info, m) for s, _, m, _ in found["evaluate"]], rig_order)
     trains = {k: {"seconds": v.get("seconds"), **(v.get("summary") or {})} for k, v in found["train"].items()}
     meta = {
@@ -172,6 +173,7 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
         "missing": found["missing"],
         "train": trains,
         "units": {"yaw": "deg", "pitch": "deg", "roll": "deg", "height": "m", "depth": "m", "lateral": "m"},
+        "domain": domain_gap(recipe, rows),
     }
     _write(out / "results.csv", rows_to_csv(rows))
     _write(out / "results.json", rows_to_json(rows, meta))
@@ -198,6 +200,38 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
     return f"{len(rows)} results{missing}; report in {out / 'report.md'}"
 
 
+def domain_gap(recipe: Recipe, rows: list[dict]) -> dict[str, Any] | None:
+    """With ``data.test``: what was trained and tested on, and the source model's IoU on each
+    kind of data at the source rig (their difference is the domain gap in every result). None without."""
+    if not recipe.data.cross_domain:
+        return None
+    d = recipe.data
+    iou = {r["rig"]: r["iou"] for r in rows if r["kind"] == "source"}
+    own, other = iou.get(TRAIN_DATA), iou.get(SOURCE)
+    return {
+        "train_data": f"{d.adapter.name} ({d.train_split}; its own test split: {d.test_split})",
+        "eval_data": f"{d.test.adapter.name} ({d.test.split}; oracles train on {d.test.train_split})",
+        "source_iou_train_data": own,
+        "source_iou_eval_data": other,
+        "gap": None if own is None or other is None else own - other,
+    }
+
+
+def _domain_lines(meta: dict) -> list[str]:
+    g = meta.get("domain")
+    if not g:
+        return []
+    lines = ["## Domain gap", "",
+             f"Models train on **{g['train_data']}** and are evaluated on **{g['eval_data']}**, as the paper trains "
+             f"on real data and tests in simulation. Every IoU except the `{TRAIN_DATA}` column (the source model on the "
+             "training data's own test split) includes that domain gap."]
+    if g["gap"] is not None:
+        lines.append(f"At the source rig the source model scores {g['source_iou_train_data']:.3f} on its own kind of data "
+                     f"and {g['source_iou_eval_data']:.3f} on the evaluation data: a domain gap of {g['gap']:+.3f} IoU, "
+                     "before any change of viewpoint. Oracles train on the evaluation data (the target domain).")
+    return [*lines, ""]
+
+
 def _train_lines(meta: dict) -> list[str]:
     lines = []
     for sid, t in meta["train"].items():
@@ -213,6 +247,7 @@ def _markdown(recipe, rows, table, meta, plots, examples, nvs) -> str:
              "", table, ""]
     if meta["missing"]:
         lines += [f"Not run yet: {', '.join(meta['missing'])}", ""]
+    lines += _domain_lines(meta)
     lines += ["## Training", "", *_train_lines(meta), ""]
     if plots:
         lines += ["## Plots", ""] + [f"![IoU against {d}](plots/iou_vs_{d}.png)" for d in plots] + [""]
@@ -251,6 +286,9 @@ def _html(recipe, table, rows, meta, plots, examples, nvs) -> str:
     ]
     if meta["missing"]:
         parts.append(f"<p>Not run yet: {html.escape(', '.join(meta['missing']))}</p>")
+    domain = _domain_lines(meta)
+    if domain:
+        parts.append("<h2>Domain gap</h2>" + "".join(f"<p>{html.escape(l).replace('**', '')}</p>" for l in domain[2:] if l))
     parts.append("<h2>Training</h2><ul>" + "".join(f"<li>{html.escape(l[2:])}</li>" for l in _train_lines(meta)) + "</ul>")
     if plots:
         parts.append("<h2>Plots</h2>" + "".join(f"<img alt='IoU against {d}' src='{_b64(b)}'>" for d, b in plots.items()))

@@ -71,8 +71,42 @@ class StageContext:
         return self.cache[key]
 
 
-def _adapter(recipe: Recipe):
-    return recipe.data.adapter.create()
+def _adapter(recipe: Recipe, domain: str = "train"):
+    try:
+        return recipe.data.adapter_for(domain).create()
+    except ConfigError as err:  # name the recipe key, not just the constructor argument
+        if err.key and not err.file:
+            where = "data.test.options" if domain == "eval" and recipe.data.cross_domain else "data.options"
+            raise ConfigError(err.message, file=str(recipe.path) if recipe.path else None, key=f"{where}.{err.key}") from None
+        raise
+
+
+def _data_key(recipe: Recipe, domain: str) -> str:
+    return "data.test.adapter" if domain == "eval" and recipe.data.cross_domain else "data.adapter"
+
+
+def served_rig(adapter, recipe: Recipe, label: str):
+    """The rig ``adapter`` serves for the recipe's rig ``label``, with the data's exact calibration.
+
+    A renderable adapter renders the recipe's rig itself. A recorded one resolves it with
+    ``check_rig`` (a named viewpoint of the paper's benchmark, say); for the source label it may
+    instead serve its own recorded rig, the one its data was taken with, when the cameras match:
+    the recipe's source rig is then the nominal rig the targets are described from.
+
+    Raises:
+        UnsupportedRigError: the adapter has no data of that rig.
+    """
+    rig = recipe.rig(label)
+    try:
+        return adapter.check_rig(rig)
+    except UnsupportedRigError:
+        if label != SOURCE:
+            raise
+        recorded = adapter.source_rig()
+        if recorded.camera_names != rig.camera_names:
+            raise UnsupportedRigError(f"rigs.source has cameras {list(rig.camera_names)}, the data has "
+                                      f"{list(recorded.camera_names)}") from None
+        return recorded
 
 
 # -- prepare -----------------------------------------------------------------------------------
@@ -80,18 +114,18 @@ def _adapter(recipe: Recipe):
 
 def run_prepare(ctx: StageContext) -> dict[str, Any]:
     r, info = ctx.recipe, ctx.stage.info
-    adapter = _adapter(r)
+    domain = info.get("domain", "train")
+    adapter, where = _adapter(r, domain), _data_key(r, domain)
     split, label = info["split"], info["rig"]
     if split not in adapter.splits():
-        raise DataError(f"data.adapter {r.data.adapter.name!r} has no split {split!r}; it offers {list(adapter.splits())}")
-    rig = r.rig(label)
+        raise DataError(f"{where} {r.data.adapter_for(domain).name!r} has no split {split!r}; it offers {list(adapter.splits())}")
     try:
-        frames = adapter.frames(split, rig)
+        frames = adapter.frames(split, served_rig(adapter, r, label))
     except UnsupportedRigError as err:
         raise UnsupportedRigError(f"cannot prepare rig {label!r} ({ctx.stage.id}): {err}") from None
     total = len(frames)
     if total == 0:
-        raise DataError(f"split {split!r} of data.adapter {r.data.adapter.name!r} has no frames")
+        raise DataError(f"split {split!r} of {where} {r.data.adapter_for(domain).name!r} has no frames")
     data = pack_frames((frames[i] for i in range(total)), r.grid, progress=lambda k: ctx.progress(k, total))
     save_prepared(data, ctx.out)
     return {"frames": total, "image_size": list(data["images"].shape[-1:-3:-1]), "positive_cells": float(data["bev"].float().mean())}
@@ -146,7 +180,7 @@ def run_transform(ctx: StageContext) -> dict[str, Any]:
     data = ctx.prepared(ctx.dep("prepare"))
     source = PreparedFrames(data)
     labels = list(info["targets"])
-    rigs = [r.rig(t) for t in labels]
+    rigs = [_target_rig(r, t) for t in labels]
     chosen, which = transform_choice(len(source), float(info["fraction"]), len(rigs), r.seed)
     total = len(chosen)
 
@@ -161,6 +195,15 @@ def run_transform(ctx: StageContext) -> dict[str, Any]:
     save_prepared(out, ctx.out)
     _transform_examples(ctx, source, chosen, which, rigs, labels, out)
     return {"frames": total, "of": len(source), "targets": labels}
+
+
+def _target_rig(recipe: Recipe, label: str):
+    """The rig frames are synthesized into: the evaluation data's exact calibration of the target
+    where it serves one (recorded viewpoints), else the recipe's rig."""
+    try:
+        return served_rig(_adapter(recipe, "eval"), recipe, label)
+    except UnsupportedRigError:
+        return recipe.rig(label)
 
 
 def _transform_examples(ctx, source, chosen, which, rigs, labels, out) -> None:
@@ -242,6 +285,16 @@ def run_train(ctx: StageContext) -> dict[str, Any]:
     r, inputs = ctx.recipe, ctx.stage.inputs
     spec, _ = _train_spec(ctx)
     mode = inputs.get("mode", "source")
+    L.seed_everything(r.seed, workers=True, verbose=False)
+    model = build_model(r)
+    if r.checkpoint is not None:
+        from vrkit.training import load_weights
+
+        load_weights(model, r.checkpoint.path, expected=r.model.name)
+    if spec.max_steps == 0:  # the checkpoint evaluated as it is
+        _save_model(ctx, model)
+        return {"steps": 0, "frames": 0, "seconds": 0.0, "samples_per_s": None, "final_loss": None, "mode": mode,
+                "checkpoint": str(r.checkpoint.path) if r.checkpoint else None}
     prepared = [p for d, p in ctx.deps.items() if d.startswith("prepare/")]
     transformed = [p for d, p in ctx.deps.items() if d.startswith("transform/")]
     base = ctx.prepared(prepared[0])
@@ -257,8 +310,6 @@ def run_train(ctx: StageContext) -> dict[str, Any]:
         bounds = {}
     dataset = _datasets(ctx, spec, sets, bounds)
 
-    L.seed_everything(r.seed, workers=True, verbose=False)
-    model = build_model(r)
     task = BEVTask(model, loss=spec.loss, pos_weight=spec.pos_weight, lr=spec.lr, weight_decay=spec.weight_decay,
                    schedule=spec.schedule, eval_names=[], val_names=[])
     generator = torch.Generator().manual_seed(r.seed)
@@ -275,6 +326,16 @@ def run_train(ctx: StageContext) -> dict[str, Any]:
     seconds = time.perf_counter() - start
     if trainer.global_step < spec.max_steps and trainer.interrupted:
         raise KeyboardInterrupt
+    _save_model(ctx, model)
+    _remove(ctx.out / "lightning")
+    loss = trainer.callback_metrics.get("train/loss")
+    return {"steps": int(trainer.global_step), "frames": len(dataset), "seconds": round(seconds, 2),
+            "samples_per_s": round(trainer.global_step * spec.batch_size / max(seconds, 1e-9), 2),
+            "final_loss": None if loss is None else float(loss), "mode": mode}
+
+
+def _save_model(ctx: StageContext, model) -> None:
+    r = ctx.recipe
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     cls = type(model)
     torch.save({"state_dict": state,
@@ -282,11 +343,6 @@ def run_train(ctx: StageContext) -> dict[str, Any]:
                                 "options": json.dumps(r.model.options, sort_keys=True, default=str),
                                 "grid": json.dumps(r.grid.to_dict(), sort_keys=True)}},
                ctx.out / MODEL_FILE)
-    _remove(ctx.out / "lightning")
-    loss = trainer.callback_metrics.get("train/loss")
-    return {"steps": int(trainer.global_step), "frames": len(dataset), "seconds": round(seconds, 2),
-            "samples_per_s": round(trainer.global_step * spec.batch_size / max(seconds, 1e-9), 2),
-            "final_loss": None if loss is None else float(loss), "mode": mode}
 
 
 def _remove(path: Path) -> None:
@@ -324,16 +380,17 @@ def run_evaluate(ctx: StageContext) -> dict[str, Any]:
     model.to(device).eval()
     data = ctx.prepared(ctx.dep("prepare"))
     calib_cams = stage.inputs.get("calibration")
-    calibration = None
-    if calib_cams is not None:
-        calibration = rig_calibration(r.rig(SOURCE), _native_size(data))
+    calibration, calib_rig = None, None
+    if calib_cams is not None:  # source*: the calibration the source model was trained with
+        calib_rig = served_rig(_adapter(r, "train"), r, SOURCE)
+        calibration = rig_calibration(calib_rig, _native_size(data))
     size = tuple(spec.image_size) if spec.image_size else None
     if size is None or size == _native_size(data):
         dataset: Dataset = PreparedSamples(data, calibration=calibration)
     else:
         from vrkit.training import BEVFrameDataset
 
-        dataset = BEVFrameDataset(PreparedFrames(data), r.grid, size, calibration_rig=r.rig(SOURCE) if calib_cams else None)
+        dataset = BEVFrameDataset(PreparedFrames(data), r.grid, size, calibration_rig=calib_rig)
     names = r.grid.class_names
     metrics = [BinaryJaccardIndex().to(device) for _ in range(len(names))]
     total_metric = BinaryJaccardIndex().to(device)

@@ -1,5 +1,6 @@
 """Training and evaluation of BEV models: the Lightning task, the data module, augmentations, losses."""
 
+from vrkit.training.checkpoint import load_weights, read_state_dict
 from vrkit.training.augment import ExtrinsicAugmentation, ImageAugmentation, mirror_boxes, resize_crop_matrix, warp_images
 from vrkit.training.datamodule import BEVDataModule, BEVFrameDataset, frame_calibration, visibility_map
 from vrkit.training.losses import bev_loss, sigmoid_focal_loss
@@ -20,4 +21,6 @@ __all__ = [
     "mirror_boxes",
     "resize_crop_matrix",
     "warp_images",
+    "load_weights",
+    "read_state_dict",
 ]

@@ -1,0 +1,86 @@
+"""Loading trained weights into a BEV model from the files users bring.
+
+Three formats are read, all with ``torch.load(weights_only=True)`` (no pickled code runs):
+
+- vrkit's ``model.pt`` (a train stage's output): ``{"state_dict", "vrkit_model": {"name", ...}}``;
+- a Lightning checkpoint of a :class:`~vrkit.training.BEVTask` (``.ckpt``): its ``state_dict``
+  keys carry the task's ``model.`` prefix;
+- a plain state dict of the model.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+from torch import nn
+
+from vrkit.errors import DataError
+
+__all__ = ["load_weights", "read_state_dict"]
+
+#: The attribute under which BEVTask holds its model (the prefix of a Lightning checkpoint's keys).
+_TASK_PREFIX = "model."
+
+
+def read_state_dict(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """``(state_dict, vrkit_model metadata or {})`` of a weights file in any of the module's formats.
+
+    Raises:
+        DataError: the file is missing, unreadable, or holds no tensors.
+    """
+    path = Path(path)
+    try:
+        blob = torch.load(path, weights_only=True, map_location="cpu")
+    except FileNotFoundError:
+        raise DataError(f"{path}: checkpoint not found") from None
+    except Exception as err:  # a foreign pickle or a truncated file: one line, not a traceback
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise DataError(f"{path}: not a weights file torch can load safely ({first[:160]})") from None
+    meta: dict[str, Any] = {}
+    if isinstance(blob, Mapping) and isinstance(blob.get("state_dict"), Mapping):
+        meta = dict(blob.get("vrkit_model") or {})
+        state = dict(blob["state_dict"])
+        if "vrkit_model" not in blob and state and all(k.startswith(_TASK_PREFIX) for k in state):
+            state = {k[len(_TASK_PREFIX):]: v for k, v in state.items()}
+    elif isinstance(blob, Mapping):
+        state = dict(blob)
+    else:
+        raise DataError(f"{path}: expected a state dict or a checkpoint with a 'state_dict', got {type(blob).__name__}")
+    if not state or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise DataError(f"{path}: holds no model weights (a mapping of parameter names to tensors)")
+    return state, meta
+
+
+def load_weights(model: nn.Module, path: str | Path, *, expected: str | None = None) -> nn.Module:
+    """Load the weights of ``path`` into ``model`` (strictly: every key and shape must match).
+
+    Args:
+        model: the model, built with the options the weights were trained with.
+        path: a vrkit ``model.pt``, a Lightning ``.ckpt`` of a BEVTask, or a plain state dict.
+        expected: the registered model name; a vrkit ``model.pt`` of another model is refused.
+
+    Raises:
+        DataError: one line naming the file and what does not fit (missing or unexpected
+            parameters, a shape mismatch, another model's weights).
+    """
+    state, meta = read_state_dict(path)
+    if expected is not None and meta.get("name") not in (None, expected):
+        raise DataError(f"{path}: weights of model {meta['name']!r}, but the recipe's model is {expected!r}")
+    own = model.state_dict()
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    if missing or unexpected:
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing (e.g. {', '.join(missing[:3])})")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected (e.g. {', '.join(unexpected[:3])})")
+        raise DataError(f"{path}: parameters do not fit {type(model).__name__} with these options: {'; '.join(parts)}")
+    for k, v in own.items():
+        if tuple(state[k].shape) != tuple(v.shape):
+            raise DataError(f"{path}: parameter {k} has shape {list(state[k].shape)}, the model expects {list(v.shape)} "
+                            "(were the model options different?)")
+    model.load_state_dict(state)
+    return model
