@@ -155,8 +155,11 @@ def test_other_sections_change_only_their_dependents(recipe_file):
     base = plan_of(recipe_file)
     assert diff(base, plan_of(recipe_file, ["outputs.examples=9"])) == {"report"}
     assert diff(base, plan_of(recipe_file, ["data.options.num_frames=5"])) == set(base.ids)
+    # Prepared data holds labels rasterised on the grid (renders themselves are cached by the adapter).
     grid = diff(base, plan_of(recipe_file, ["grid.x=[0, 40]"]))
-    assert {base[i].kind for i in grid} == {"train", "evaluate", "report"}
+    assert grid == set(base.ids)
+    visibility = diff(base, plan_of(recipe_file, ["grid.min_visibility=0.2"]))
+    assert {base[i].kind for i in visibility} == {"train", "evaluate", "report"}
     synth = diff(base, plan_of(recipe_file, ["synthesizers.learned.options={iterations: 2}"]))
     assert synth == {"fit/learned", "transform/learned/multi/0.5", "train/nvs_learned_multi/0.5",
                      "evaluate/nvs_learned_multi/pitch-4/0.5", "evaluate/nvs_learned_multi/pitch+4/0.5", "report"}

@@ -68,8 +68,32 @@ class Recorded(BoringDataset):
     """Recorded data (its own rig only) with other content than the default boring frames."""
 
 
+class PartlyVisible(BoringDataset):
+    """Renderable boring frames whose three cars are 0%, 30% and 100% visible."""
+
+    renders_any_rig = True
+
+    def frame(self, split, index, rig):
+        frame = super().frame(split, index, rig)
+        b = frame.boxes
+        from vrkit.data import Boxes3D
+
+        vis = torch.tensor([0.0, 0.3, 1.0], dtype=torch.float64)[: len(b)]
+        return frame.replace(boxes=Boxes3D(b.center, b.size, b.rotation, b.category, b.instance, vis))
+
+
+class AllVehicles(BoringBEVModel):
+    """Predicts a vehicle in every cell (a known answer for the IoU: labelled cells / counted cells)."""
+
+    def forward(self, images, intrinsics, extrinsics):
+        out = super().forward(images, intrinsics, extrinsics)
+        return 0 * out + 10.0
+
+
 def registry():
     reg = make_registry()
+    reg.register("datasets", "partly_visible", PartlyVisible)
+    reg.register("bev_models", "all_vehicles", AllVehicles)
     reg.register("datasets", "viewpoints", NamedViewpoints)
     reg.register("datasets", "seeded", Recorded)
     return reg
@@ -275,3 +299,30 @@ def test_load_weights_reads_vrkit_lightning_and_plain_formats(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(DataError, match="not a weights file"):
         read_state_dict(tmp_path / "junk.pt")
+
+
+# -- grid.min_visibility -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("threshold", [0.0, 0.1, 0.5])
+def test_the_visibility_filter_leaves_unseen_objects_out_of_the_iou(recipe_file, tmp_path, threshold):
+    out = tmp_path / "out"
+    recipe, plan = load(recipe_file, ["data.adapter=partly_visible", "model.name=all_vehicles",
+                                      f"grid.min_visibility={threshold}", "experiments=[{kind: source}]",
+                                      "rigs.sweeps=[]"])
+    assert plan["train/source"].inputs["min_visibility"] == threshold
+    execute(plan, recipe, out, quiet=True)
+    data = load_prepared(stage_folders(plan, out)["prepare/source/test"])
+    bev, vis = data["bev"].bool(), data["visibility"].float()
+    ignored = bev & (vis < threshold)
+    expected = float((bev & ~ignored).sum()) / float(bev.numel() - ignored.sum())
+    iou = results(out)["results"][0]["iou"]
+    assert iou == pytest.approx(expected, rel=1e-5)
+    if threshold == 0.5:  # both less visible cars are out: a different number than without the filter
+        assert float(ignored.sum()) > 0 and iou != pytest.approx(float(bev.sum()) / bev.numel())
+
+
+def test_the_grid_is_part_of_the_prepared_data_key(recipe_file):
+    _, a = load(recipe_file)
+    _, b = load(recipe_file, ["grid.resolution=0.5"])
+    assert a["prepare/source/train"].key != b["prepare/source/train"].key  # labels are rasterised on the grid

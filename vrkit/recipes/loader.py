@@ -335,6 +335,7 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
         trainer=dict(cfg["trainer"]),
         outputs=outputs,
         checkpoint=checkpoint,
+        min_visibility=float(cfg["grid"]["min_visibility"]),
         path=path,
         config=cfg,
     )

@@ -6,7 +6,7 @@ Stage kinds and what each one's key covers (besides the keys of the stages it de
 kind       one per                                              inputs hashed into the key
 ========== ==================================================== ===============================
 prepare    split and rig: the source train and test sets, each  adapter (name, options, version),
-           target's test set, each target's train set when an   split name, the rig's cameras
+           target's test set, each target's train set when an   split name, the rig's cameras, grid
            oracle trains on it (test and oracle sets from
            ``data.test`` when set, plus the training data's
            own test split for the domain gap)
@@ -19,9 +19,8 @@ evaluate   trained model and evaluation rig                     the calibration 
 report     the whole run                                        outputs, experiments, targets
 ========== ==================================================== ===============================
 
-Prepared data does not depend on the recipe's ``seed`` or ``grid``: the adapter's options fix the
-frames (give it its own seed option), and BEV labels are rasterised from the boxes when training
-and evaluating. Stage ids are readable paths (``train/oracle/pitch+4``); ``--only`` matches them
+Prepared data does not depend on the recipe's ``seed``: the adapter's options fix the frames (give
+it its own seed option). It does depend on the ``grid``, which its BEV labels are rasterised on. Stage ids are readable paths (``train/oracle/pitch+4``); ``--only`` matches them
 with shell patterns. Identical work (say ``source`` and ``source_star`` both needing the source
 model) is one stage.
 
@@ -240,7 +239,7 @@ class _Builder:
             f"prepare/{label}/{role}{suffix}",
             "prepare",
             (),
-            {"adapter": adapter, "split": split, "cameras": _cameras(rig)},
+            {"adapter": adapter, "split": split, "cameras": _cameras(rig), "grid": r.grid},
             {"rig": label, "role": role, "split": split, "domain": domain},
         )
 
@@ -280,7 +279,8 @@ class _Builder:
         r = self.recipe
         spec = exp.train or r.train
         train = {k: v for k, v in spec.to_dict().items() if k not in _NOT_RESULTS["train"]}
-        inputs = {"model": r.model, "grid": r.grid, "train": train, "trainer": _trainer(r), "seed": r.seed, **mode}
+        inputs = {"model": r.model, "grid": r.grid, "train": train, "trainer": _trainer(r), "seed": r.seed,
+                  "min_visibility": r.min_visibility, **mode}
         if r.checkpoint is not None:  # by content: a moved file is the same model, an overwritten one is not
             inputs["checkpoint"] = r.checkpoint.sha256
         return self.add(stage_id, "train", deps, inputs, info)
@@ -288,7 +288,8 @@ class _Builder:
     def evaluate(self, stage_id: str, model: str, label: str, exp: Experiment, *, calibration: str | None = None,
                  fraction: float | None = None, domain: str | None = None) -> str:
         r = self.recipe
-        inputs = {"calibration": None if calibration is None else _cameras(r.rig(calibration))}
+        inputs = {"calibration": None if calibration is None else _cameras(r.rig(calibration)),
+                  "min_visibility": r.min_visibility}
         info = {"experiment": exp.name, "kind": exp.kind, "rig": TRAIN_DATA if domain == "train" else label,
                 "deltas": r.deltas(label), "fraction": fraction, "model": model}
         return self.add(stage_id, "evaluate", (model, self.prepare(label, "test", domain)), inputs, info)

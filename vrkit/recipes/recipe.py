@@ -199,6 +199,7 @@ class Recipe:
     trainer: dict[str, Any]
     outputs: OutputsSpec
     checkpoint: Checkpoint | None = None
+    min_visibility: float = 0.0
     path: Path | None = None
     config: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 

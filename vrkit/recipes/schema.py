@@ -562,6 +562,13 @@ RECIPE = Section(
                         {"vehicle": ["vehicle.*"]},
                         "channel name -> shell patterns matched against box categories",
                     ),
+                    "min_visibility": Field(
+                        Float(min=0, max=1),
+                        0.0,
+                        "cells of objects less visible than this (the fraction of the object's pixels the rig "
+                        "sees) are left out of the loss and the IoU, as CVT's visibility filter; 0 keeps all. An "
+                        "object no camera sees cannot be predicted from images",
+                    ),
                 }
             ),
             {},

@@ -174,6 +174,7 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
         "train": trains,
         "units": {"yaw": "deg", "pitch": "deg", "roll": "deg", "height": "m", "depth": "m", "lateral": "m"},
         "domain": domain_gap(recipe, rows),
+        "min_visibility": recipe.min_visibility,
     }
     _write(out / "results.csv", rows_to_csv(rows))
     _write(out / "results.json", rows_to_json(rows, meta))
@@ -217,6 +218,13 @@ def domain_gap(recipe: Recipe, rows: list[dict]) -> dict[str, Any] | None:
     }
 
 
+def _visibility_note(recipe: Recipe) -> str:
+    if recipe.min_visibility <= 0:
+        return ""
+    return (f" Cells of objects less than {100 * recipe.min_visibility:g}% visible from the evaluated rig are left out "
+            "(grid.min_visibility): nothing in the images shows them.")
+
+
 def _domain_lines(meta: dict) -> list[str]:
     g = meta.get("domain")
     if not g:
@@ -243,8 +251,8 @@ def _train_lines(meta: dict) -> list[str]:
 def _markdown(recipe, rows, table, meta, plots, examples, nvs) -> str:
     lines = [f"# vrkit report: {recipe.name}", "", f"Written {meta['written']}. Classes: {', '.join(meta['classes'])}.",
              "Dataset-level IoU (logits > 0) on the test split, per rig. In parentheses: the share of the "
-             "source-to-oracle gap the method recovers on that rig, (IoU - IoU_source) / (IoU_oracle - IoU_source).",
-             "", table, ""]
+             "source-to-oracle gap the method recovers on that rig, (IoU - IoU_source) / (IoU_oracle - IoU_source)."
+             + _visibility_note(recipe), "", table, ""]
     if meta["missing"]:
         lines += [f"Not run yet: {', '.join(meta['missing'])}", ""]
     lines += _domain_lines(meta)
@@ -281,7 +289,7 @@ def _html(recipe, table, rows, meta, plots, examples, nvs) -> str:
         "td:first-child,th:first-child{text-align:left}img{max-width:100%;margin:4px 0}</style></head><body>",
         f"<h1>vrkit report: {html.escape(recipe.name)}</h1>",
         f"<p>Written {html.escape(meta['written'])}. Dataset-level IoU (logits &gt; 0) per rig; in parentheses the "
-        "share of the source-to-oracle gap recovered.</p>",
+        f"share of the source-to-oracle gap recovered.{html.escape(_visibility_note(recipe))}</p>",
         _md_table_to_html(table),
     ]
     if meta["missing"]:

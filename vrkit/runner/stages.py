@@ -311,7 +311,7 @@ def run_train(ctx: StageContext) -> dict[str, Any]:
     dataset = _datasets(ctx, spec, sets, bounds)
 
     task = BEVTask(model, loss=spec.loss, pos_weight=spec.pos_weight, lr=spec.lr, weight_decay=spec.weight_decay,
-                   schedule=spec.schedule, eval_names=[], val_names=[])
+                   schedule=spec.schedule, min_visibility=r.min_visibility or None, eval_names=[], val_names=[])
     generator = torch.Generator().manual_seed(r.seed)
     loader = DataLoader(dataset, batch_size=spec.batch_size, shuffle=True, num_workers=spec.num_workers,
                         persistent_workers=spec.num_workers > 0, drop_last=len(dataset) > spec.batch_size,
@@ -373,6 +373,8 @@ def eval_device(recipe: Recipe) -> torch.device:
 def run_evaluate(ctx: StageContext) -> dict[str, Any]:
     from torchmetrics.classification import BinaryJaccardIndex
 
+    from vrkit.training import IGNORE_INDEX, counted_cells
+
     r, stage = ctx.recipe, ctx.stage
     spec, _ = _train_spec(ctx)
     model = load_model(r, ctx.dep("train"))
@@ -392,8 +394,9 @@ def run_evaluate(ctx: StageContext) -> dict[str, Any]:
 
         dataset = BEVFrameDataset(PreparedFrames(data), r.grid, size, calibration_rig=calib_rig)
     names = r.grid.class_names
-    metrics = [BinaryJaccardIndex().to(device) for _ in range(len(names))]
-    total_metric = BinaryJaccardIndex().to(device)
+    # Cells of objects below the visibility filter are neither hits nor misses (IGNORE_INDEX).
+    metrics = [BinaryJaccardIndex(ignore_index=IGNORE_INDEX).to(device) for _ in range(len(names))]
+    total_metric = BinaryJaccardIndex(ignore_index=IGNORE_INDEX).to(device)
     keep = int(r.outputs.examples)
     kept: list[torch.Tensor] = []
     loader = DataLoader(dataset, batch_size=max(1, min(16, spec.batch_size * 2)), shuffle=False)
@@ -404,6 +407,9 @@ def run_evaluate(ctx: StageContext) -> dict[str, Any]:
             # Probabilities in [0, 1] make torchmetrics threshold at 0.5 = logits > 0, never guess.
             prob = torch.sigmoid(logits.float())
             target = batch["bev"].to(device).long()
+            if r.min_visibility > 0:
+                counted = counted_cells(target, batch["visibility"], r.min_visibility)
+                target = target.masked_fill(~counted, IGNORE_INDEX)
             total_metric.update(prob, target)
             for c, m in enumerate(metrics):
                 m.update(prob[:, c], target[:, c])
@@ -413,7 +419,7 @@ def run_evaluate(ctx: StageContext) -> dict[str, Any]:
             ctx.progress(done, n)
     iou = {name: float(m.compute()) for name, m in zip(names, metrics)}
     result = {"iou": float(total_metric.compute()), "iou_per_class": iou, "frames": n, "classes": list(names),
-              "calibration": "source" if calib_cams is not None else "own"}
+              "calibration": "source" if calib_cams is not None else "own", "min_visibility": r.min_visibility}
     (ctx.out / METRICS_FILE).write_text(json.dumps(result, indent=2))
     torch.save({"prob": torch.stack(kept) if kept else torch.zeros(0), "index": list(range(len(kept)))},
                ctx.out / EXAMPLES_FILE)

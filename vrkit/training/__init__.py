@@ -4,7 +4,7 @@ from vrkit.training.checkpoint import load_weights, read_state_dict
 from vrkit.training.augment import ExtrinsicAugmentation, ImageAugmentation, mirror_boxes, resize_crop_matrix, warp_images
 from vrkit.training.datamodule import BEVDataModule, BEVFrameDataset, frame_calibration, visibility_map
 from vrkit.training.losses import bev_loss, sigmoid_focal_loss
-from vrkit.training.task import IGNORE_INDEX, BEVTask, NonFiniteLossError
+from vrkit.training.task import IGNORE_INDEX, BEVTask, NonFiniteLossError, counted_cells
 
 __all__ = [
     "BEVTask",
@@ -14,6 +14,7 @@ __all__ = [
     "ExtrinsicAugmentation",
     "NonFiniteLossError",
     "IGNORE_INDEX",
+    "counted_cells",
     "bev_loss",
     "sigmoid_focal_loss",
     "frame_calibration",

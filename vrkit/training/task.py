@@ -13,7 +13,7 @@ from vrkit.errors import ConfigError, VrkitError
 from vrkit.interfaces import BEVModel
 from vrkit.training.losses import LOSSES, bev_loss
 
-__all__ = ["BEVTask", "NonFiniteLossError", "SCHEDULES", "IGNORE_INDEX"]
+__all__ = ["BEVTask", "NonFiniteLossError", "SCHEDULES", "IGNORE_INDEX", "counted_cells"]
 
 SCHEDULES = ("cosine", "onecycle", "constant")
 #: Target value of cells left out of the IoU (barely visible objects under the visibility filter).
@@ -22,6 +22,15 @@ IGNORE_INDEX = -1
 
 class NonFiniteLossError(VrkitError, FloatingPointError):
     """The training loss became NaN or infinite; training stops at that step."""
+
+
+def counted_cells(target: torch.Tensor, visibility: torch.Tensor, min_visibility: float) -> torch.Tensor:
+    """The visibility filter: bool mask of the cells that count in the loss and the IoU.
+
+    Empty cells always count; a labelled cell counts when the most visible object covering it
+    is at least ``min_visibility`` visible. Shapes: ``target``, ``visibility`` ``[B, C, X, Y]``.
+    """
+    return (target == 0) | (visibility.to(target.device) >= min_visibility)
 
 
 class BEVTask(L.LightningModule):
@@ -123,8 +132,7 @@ class BEVTask(L.LightningModule):
             return target, None
         if "visibility" not in batch:
             raise ConfigError("min_visibility is set but the batch has no 'visibility' entry", key="task.min_visibility")
-        keep = (target == 0) | (batch["visibility"] >= self.hparams.min_visibility)
-        return target, keep
+        return target, counted_cells(target, batch["visibility"], self.hparams.min_visibility)
 
     def _loss(self, logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         h = self.hparams
