@@ -181,3 +181,43 @@ def test_fisheye_source_to_rectified_pinhole_target():
     road = out.valid & (true_depth > 0) & (true_depth < 10)
     assert road.float().mean() > 0.1
     assert (out.images - truth).abs()[road.expand_as(truth)].mean() < 0.015
+
+
+def test_the_runner_fits_on_sequences_and_transforms_with_depth(tmp_path, one_torch_thread):
+    """Through `vrkit run`: the fit stage gets frames with neighbours and lidar, the mesh synthesizer
+    gets the renderer's depth (prepared data keeps neither)."""
+    from vrkit.recipes import build_plan, load_recipe
+    from vrkit.runner import execute, stage_folders
+    from vrkit.runner.data import load_prepared
+
+    recipe_file = tmp_path / "ws.yaml"
+    recipe_file.write_text("""
+name: ws
+data:
+  adapter: procedural
+  options: {scenes: {train: 1, test: 1}, frames_per_scene: 3, image_size: [64, 32], blocks: 1, moving_vehicles: 3,
+            pedestrians: 0, lidar: true, lidar_azimuth_steps: 128}
+rigs:
+  source: {preset: nuscenes_front, resize: [64, 32]}
+  targets: [{perturb: {height: 0.4}}]
+grid: {x: [0, 16], y: [-8, 8], resolution: 1.0}
+model: {name: lss, options: {stride: 8, depth: [2.0, 18.0, 4.0], channels: 8, bev_channels: 8}}
+synthesizers:
+  worldsheet: {name: worldsheet, options: {rows: 5, cols: 9, width: 8, batch_size: 2, max_steps: 2}}
+  mesh: {name: mesh, options: {cell: 8, source: depth}}
+experiments:
+  - {kind: nvs, synthesizer: worldsheet, fractions: [1.0]}
+  - {kind: nvs, synthesizer: mesh, fractions: [1.0]}
+train: {max_steps: 1, batch_size: 2}
+trainer: {enable_progress_bar: false, accelerator: cpu}
+outputs: {examples: 1, plots: false, html: false}
+""")
+    recipe = load_recipe(recipe_file)
+    plan = build_plan(recipe)
+    out = tmp_path / "out"
+    execute(plan.select(["fit/*", "transform/*"], with_deps=True), recipe, out, quiet=True)
+    folders = stage_folders(plan, out)
+    assert (folders["fit/worldsheet"] / "synthesizer.pt").is_file()
+    for name in ("worldsheet", "mesh"):
+        made = load_prepared(folders[f"transform/{name}/height+0.40/1"])
+        assert len(made["images"]) == 3 and made["valid"] is not None and made["valid"].float().mean() > 0.3, name

@@ -134,11 +134,17 @@ def run_prepare(ctx: StageContext) -> dict[str, Any]:
 # -- fit ---------------------------------------------------------------------------------------
 
 
+def source_train_frames(recipe: Recipe):
+    """The source training frames as the adapter serves them, with everything a synthesizer may
+    need that prepared data leaves out (temporal neighbours, lidar, depth, semantics)."""
+    adapter = _adapter(recipe, "train")
+    return adapter.frames(recipe.data.train_split, served_rig(adapter, recipe, SOURCE))
+
+
 def run_fit(ctx: StageContext) -> dict[str, Any]:
     name = ctx.stage.info["synthesizer"]
     ref = ctx.recipe.synthesizers[name]
-    data = ctx.prepared(ctx.dep("prepare"))
-    frames = PreparedFrames(data)
+    frames = source_train_frames(ctx.recipe)
     if len(frames) == 0:
         raise DataError(f"synthesizer {name!r} needs fitting but the source training split has no frames")
     synth = ref.create()
@@ -178,7 +184,10 @@ def run_transform(ctx: StageContext) -> dict[str, Any]:
     name = info["synthesizer"]
     synth = _synthesizer(ctx, name)
     data = ctx.prepared(ctx.dep("prepare"))
-    source = PreparedFrames(data)
+    source = source_train_frames(r)
+    if len(source) != len(data["images"]):
+        raise DataError(f"{ctx.stage.id}: the adapter now serves {len(source)} source training frames, the prepared "
+                        f"set has {len(data['images'])}; its data changed under the same options")
     labels = list(info["targets"])
     rigs = [_target_rig(r, t) for t in labels]
     chosen, which = transform_choice(len(source), float(info["fraction"]), len(rigs), r.seed)
