@@ -155,3 +155,34 @@ def test_toy_world_is_a_conforming_renderable_adapter():
     assert not torch.equal(world.frames("train")[0].images, world.frames("test")[0].images)
     # Every kept box is seen by at least min_visible_pixels pixels.
     assert (a.boxes.visibility > 0).all()
+
+
+def test_the_runners_fast_mirror_equals_the_datamodules_flip():
+    """vrkit.runner.data.mirror_sample flips stored tensors; the datamodule re-rasterises mirrored
+    boxes. On a grid symmetric in y both give the same sample, bit for bit."""
+    from vrkit.runner.data import PreparedSamples, mirror_sample, pack_frames
+    from vrkit.testing import BoringDataset
+
+    grid = BEVGrid(x=(0.0, 24.0), y=(-10.0, 10.0), resolution=0.5)
+    frames = BoringDataset(num_frames=3).frames("train")
+    stored = PreparedSamples(pack_frames((frames[i] for i in range(3)), grid))
+    flip_all = BEVFrameDataset(frames, grid, augment=ImageAugmentation(resize=(1.0, 1.0), rotate_deg=0.0, flip=1.0))
+    for i in range(3):
+        slow = flip_all.transform(frames[i], np.random.default_rng(i))
+        fast = mirror_sample(stored[i])
+        assert slow["bev"].sum() > 0
+        assert torch.equal(fast["bev"], slow["bev"])
+        for key in ("intrinsics", "extrinsics"):  # float32 here, float64 there before the cast
+            assert torch.allclose(fast[key], slow[key], atol=1e-4), key
+        assert torch.allclose(fast["images"], slow["images"], atol=1 / 255)  # stored as uint8
+        assert torch.allclose(fast["visibility"], slow["visibility"], atol=1e-3)  # stored as float16
+
+
+def test_rasterize_values_give_the_most_visible_box_per_cell():
+    grid = BEVGrid(x=(0.0, 10.0), y=(-5.0, 5.0), resolution=1.0)
+    boxes = Boxes3D.from_yaw([[3.0, 0.0, 0.5], [4.0, 0.0, 0.5], [50.0, 0.0, 0.5]], [[3.0, 1.0, 1.0]] * 3, [0.0] * 3,
+                             ["vehicle.car"] * 3, visibility=[0.2, 0.7, 1.0])
+    out = grid.rasterize(boxes, values=boxes.visibility)[0]
+    # Cell centres at x = i + 0.5: the first box covers cells 1-4, the second 2-5 (edges inclusive).
+    assert out[1, 5] == pytest.approx(0.2) and out[2, 5] == pytest.approx(0.7) and out[5, 5] == pytest.approx(0.7)
+    assert out[6, 5] == 0 and float(out.max()) == pytest.approx(0.7)  # the third box lies off the grid

@@ -326,3 +326,23 @@ def test_the_grid_is_part_of_the_prepared_data_key(recipe_file):
     _, a = load(recipe_file)
     _, b = load(recipe_file, ["grid.resolution=0.5"])
     assert a["prepare/source/train"].key != b["prepare/source/train"].key  # labels are rasterised on the grid
+
+
+def test_train_flip_mirrors_stored_samples_on_a_symmetric_grid(recipe_file, tmp_path):
+    from vrkit.runner import stages
+    from vrkit.runner.data import PreparedSamples
+    from vrkit.training import BEVFrameDataset
+
+    out = tmp_path / "out"
+    recipe, plan = load(recipe_file, ["train.flip=true", "experiments=[{kind: source}]", "rigs.sweeps=[]"])
+    execute(plan.select("prepare/*"), recipe, out, quiet=True)
+    data = load_prepared(stage_folders(plan, out)["prepare/source/train"])
+    ctx = stages.StageContext(recipe, plan["train/source"], {}, tmp_path)
+    fast = stages._datasets(ctx, recipe.train, [(data, None)], None)
+    assert isinstance(fast, PreparedSamples) and fast.flip == 0.5
+    torch.manual_seed(0)
+    flipped = sum(not torch.equal(fast[0]["images"], data["images"][0].float() / 255) for _ in range(40))
+    assert 8 < flipped < 32  # about half
+    recipe2, _ = load(recipe_file, ["train.flip=true", "grid.y=[-6, 8]"])  # asymmetric: re-rasterised instead
+    ctx2 = stages.StageContext(recipe2, plan["train/source"], {}, tmp_path)
+    assert isinstance(stages._datasets(ctx2, recipe2.train, [(data, None)], None), BEVFrameDataset)

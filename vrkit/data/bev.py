@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from vrkit.data.boxes import Boxes3D
-from vrkit.errors import ConfigError
+from vrkit.errors import ConfigError, ShapeError
 
 __all__ = ["BEVGrid", "DEFAULT_CLASSES"]
 
@@ -92,25 +92,32 @@ class BEVGrid:
                 return c
         return None
 
-    def rasterize(self, boxes: Boxes3D, min_visibility: float = 0.0) -> torch.Tensor:
+    def rasterize(self, boxes: Boxes3D, min_visibility: float = 0.0, values: torch.Tensor | None = None) -> torch.Tensor:
         """Mark the cells whose centre lies inside a box's footprint, ``[C, X, Y]`` float32 in {0, 1}.
 
         The footprint is the box's vertical projection onto the ground (its rectangle for an
         upright box, the convex hull of its corners for a tilted one); a centre on the boundary
-        counts as inside. Boxes with ``visibility < min_visibility`` are left out.
+        counts as inside. Boxes with ``visibility < min_visibility`` are left out. With
+        ``values [M]``, a cell holds the largest value of the boxes covering it instead of 1
+        (e.g. ``values=boxes.visibility``), 0 where none does.
         """
+        weights = np.ones(len(boxes), dtype=np.float32) if values is None else np.asarray(values, dtype=np.float32).reshape(-1)
+        if len(weights) != len(boxes):
+            raise ShapeError(f"rasterize: expected one value per box ({len(boxes)}), got {len(weights)}")
         c_total, nx, ny = self.shape
         out = torch.zeros(self.shape, dtype=torch.float32)
         if len(boxes) == 0:
             return out
         corners = boxes.corners()[..., :2].numpy()
         res, x0, y0 = self.resolution, self.x[0], self.y[0]
-        for k in range(len(boxes)):
+        # The footprint's bounding rectangle is the corners': boxes off the grid skip the hull.
+        los, his = corners.min(1), corners.max(1)
+        on_grid = (his[:, 0] >= self.x[0]) & (los[:, 0] <= self.x[1]) & (his[:, 1] >= self.y[0]) & (los[:, 1] <= self.y[1])
+        for k in np.flatnonzero(on_grid):
             c = self.class_of(boxes.category[k])
             if c is None or float(boxes.visibility[k]) < min_visibility:
                 continue
-            hull = _convex_hull(corners[k])
-            lo, hi = hull.min(0), hull.max(0)
+            lo, hi = los[k], his[k]
             # Only cells whose centres can fall in the footprint's bounding rectangle.
             i0 = max(int(math.ceil((lo[0] - x0) / res - 0.5)), 0)
             i1 = min(int(math.floor((hi[0] - x0) / res - 0.5)), nx - 1)
@@ -121,9 +128,9 @@ class BEVGrid:
             ci = x0 + (np.arange(i0, i1 + 1) + 0.5) * res
             cj = y0 + (np.arange(j0, j1 + 1) + 0.5) * res
             px, py = np.meshgrid(ci, cj, indexing="ij")
-            inside = _inside_convex(hull, px, py)
+            inside = _inside_convex(_convex_hull(corners[k]), px, py)
             out[c, i0 : i1 + 1, j0 : j1 + 1] = torch.maximum(
-                out[c, i0 : i1 + 1, j0 : j1 + 1], torch.from_numpy(inside.astype(np.float32))
+                out[c, i0 : i1 + 1, j0 : j1 + 1], torch.from_numpy(inside.astype(np.float32) * weights[k])
             )
         return out
 

@@ -158,6 +158,7 @@ class TrainSpec:
     num_workers: int = 0
     image_size: tuple[int, int] | None = None
     augment: bool = False
+    flip: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)

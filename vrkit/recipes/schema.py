@@ -423,7 +423,10 @@ TRAIN = Section(
             None,
             "[width, height] the images are resized to before the model; default: the rig's size",
         ),
-        "augment": Field(Bool(), False, "photometric augmentation of training images"),
+        "augment": Field(Bool(), False, "LSS-style random resize, crop, in-plane rotation and flip of training images "
+                         "(intrinsics and labels follow)"),
+        "flip": Field(Bool(), False, "mirror half the training samples left to right (images, calibration and labels "
+                      "together): twice the scenes at no cost, and no change of viewpoint"),
     }
 )
 

@@ -34,11 +34,11 @@ from vrkit.data.boxes import Boxes3D
 from vrkit.data.frame import Frame
 from vrkit.errors import DataError
 from vrkit.rig import RigSpec
-from vrkit.training.augment import resize_crop_matrix
+from vrkit.training.augment import MIRROR_CAMERA, MIRROR_EGO, flip_matrix, resize_crop_matrix
 from vrkit.training.datamodule import frame_calibration, visibility_map
 
 __all__ = ["FRAMES_FILE", "pack_frames", "save_prepared", "load_prepared", "PreparedFrames", "PreparedSamples",
-           "rig_calibration"]
+           "rig_calibration", "mirror_sample"]
 
 FRAMES_FILE = "frames.pt"
 
@@ -193,13 +193,18 @@ class PreparedSamples(Dataset):
         data: a dict from :func:`load_prepared`.
         indices: which frames (default: all).
         calibration: ``(K [N, 3, 3], E [N, 4, 4])`` passed instead of each frame's own (source*).
+        flip: probability of mirroring a sample left to right (training), as
+            :class:`~vrkit.training.ImageAugmentation` does: images flipped, ``K' = Fl K F``,
+            ``E' = M E F`` and the labels mirrored in ``y``. Exact on the stored labels only for a
+            grid symmetric in ``y`` (the runner checks), so no re-rasterisation is needed.
     """
 
     def __init__(self, data: dict[str, Any], indices: Sequence[int] | None = None,
-                 calibration: tuple[torch.Tensor, torch.Tensor] | None = None):
+                 calibration: tuple[torch.Tensor, torch.Tensor] | None = None, flip: float = 0.0):
         self.data = data
         self.indices = list(range(len(data["images"]))) if indices is None else [int(i) for i in indices]
         self.calibration = calibration
+        self.flip = float(flip)
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -208,10 +213,29 @@ class PreparedSamples(Dataset):
         k = self.indices[i]
         d = self.data
         K, E = (d["intrinsics"][k], d["extrinsics"][k]) if self.calibration is None else self.calibration
-        return {
+        sample = {
             "images": d["images"][k].float() / 255.0,
             "intrinsics": K.float(),
             "extrinsics": E.float(),
             "bev": d["bev"][k].float(),
             "visibility": d["visibility"][k].float(),
         }
+        # torch's RNG: seeded by Lightning per run and per DataLoader worker.
+        if self.flip and float(torch.rand(())) < self.flip:
+            sample = mirror_sample(sample)
+        return sample
+
+
+def mirror_sample(sample: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A sample seen in a mirror (ego ``y -> -y``): see :mod:`vrkit.training.augment`'s convention."""
+    W = sample["images"].shape[-1]
+    Fl = torch.as_tensor(flip_matrix(W), dtype=torch.float32)
+    Fc = torch.as_tensor(MIRROR_CAMERA, dtype=torch.float32)
+    Me = torch.as_tensor(MIRROR_EGO, dtype=torch.float32)
+    return {
+        "images": sample["images"].flip(-1),
+        "intrinsics": Fl @ sample["intrinsics"] @ Fc[:3, :3],
+        "extrinsics": Me @ sample["extrinsics"] @ Fc,
+        "bev": sample["bev"].flip(-1),
+        "visibility": sample["visibility"].flip(-1),
+    }

@@ -263,15 +263,24 @@ def _datasets(ctx: StageContext, spec, sets: list[tuple[dict, list[int] | None]]
     from vrkit.training import BEVFrameDataset, ExtrinsicAugmentation, ImageAugmentation
 
     size = tuple(spec.image_size) if spec.image_size else None
+    grid = ctx.recipe.grid
+    # Stored labels mirror exactly when the grid is symmetric about the ego's x axis.
+    symmetric = abs(grid.y[0] + grid.y[1]) < 1e-9
     parts: list[Dataset] = []
     for data, idx in sets:
         if idx is not None and len(idx) == 0:
             continue
-        plain = not spec.augment and extrinsic_bounds is None and (size is None or size == _native_size(data))
+        plain = (not spec.augment and extrinsic_bounds is None and (size is None or size == _native_size(data))
+                 and (symmetric or not spec.flip))
         if plain:
-            parts.append(PreparedSamples(data, idx))
+            parts.append(PreparedSamples(data, idx, flip=0.5 if spec.flip else 0.0))
         else:
-            aug = ImageAugmentation() if spec.augment else None
+            if spec.augment:
+                aug = ImageAugmentation()
+            elif spec.flip:
+                aug = ImageAugmentation(resize=(1.0, 1.0), rotate_deg=0.0, flip=0.5)
+            else:
+                aug = None
             ext = None
             if extrinsic_bounds is not None:
                 deg = {k: [math.degrees(v) for v in extrinsic_bounds.get(k, (0.0, 0.0))] for k in ("yaw", "pitch", "roll")}

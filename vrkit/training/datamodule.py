@@ -43,11 +43,7 @@ __all__ = ["BEVFrameDataset", "BEVDataModule", "visibility_map", "frame_calibrat
 
 def visibility_map(grid: BEVGrid, boxes: Boxes3D) -> torch.Tensor:
     """``[C, X, Y]``: for each cell the largest ``visibility`` of the boxes covering it, 0 elsewhere."""
-    out = torch.zeros(grid.shape, dtype=torch.float32)
-    for k in range(len(boxes)):
-        one = grid.rasterize(boxes.select(torch.arange(len(boxes)) == k))
-        out = torch.maximum(out, one * float(boxes.visibility[k]))
-    return out
+    return grid.rasterize(boxes, values=boxes.visibility)
 
 
 def frame_calibration(frame: Frame, rig=None) -> tuple[np.ndarray, np.ndarray]:
