@@ -8,11 +8,22 @@
 # transformed; the paper used 25%, 50% and 100%: recipes/paper/paper_table1.yaml), the multi-rig
 # variant (one model for all six targets) and an oracle per target.
 #
-# CPU-sized (base.yaml plus pitch_sweep's model and steps): 15 models, about an hour on two free
-# cores. Cut it down with --set, e.g. --set 'experiments[3].targets=[pitch-5]'.
+# The paper's method: nvs_worldsheet re-renders half the source frames into each target with the
+# Worldsheet synthesizer (fitted once on the source training sequences, with lidar supervision,
+# SSIM, per-pixel minimum and automasking), one model per target, beside the homography baseline.
+#
+# CPU-sized (base.yaml plus pitch_sweep's model and steps): 21 models and one Worldsheet fit, more
+# than an hour on two free cores. Cut it down with --set, e.g. --set 'experiments[3].targets=[pitch-5]'.
 
 include: pitch_sweep.yaml
 name: paper_table1
+
+data:
+  options:
+    lidar: true                  # the Worldsheet synthesizer's depth supervision (Eq. 2)
+
+synthesizers:
+  worldsheet: {name: worldsheet, options: {max_steps: 1000}}
 
 rigs:
   sweeps: []
@@ -29,5 +40,6 @@ experiments:
   - {kind: source_star}
   - {kind: extrinsic_aug}
   - {kind: nvs, synthesizer: homography, fractions: [0.5]}
+  - {kind: nvs, synthesizer: worldsheet, fractions: [0.5]}          # the paper's "Ours"
   - {kind: nvs, name: nvs_multi, synthesizer: homography, fractions: [0.5], multi_rig: true}
   - {kind: oracle}

@@ -47,5 +47,8 @@ def test_paper_table1_has_the_six_targets_and_every_experiment():
     assert recipe.target_names == ("pitch-10", "pitch-5", "pitch+5", "depth+1.50", "height+0.20", "height+0.80")
     assert {e.kind for e in recipe.experiments} == {"source", "source_star", "extrinsic_aug", "nvs", "oracle"}
     assert any(e.multi_rig for e in recipe.experiments)
+    assert recipe.experiment("nvs_worldsheet").targets == recipe.target_names  # the paper's method on all six
+    assert recipe.data.options["lidar"] is True  # its lidar supervision
     gpu = load_recipe(REPO / "recipes" / "paper" / "paper_table1.yaml")
     assert gpu.experiment("nvs_homography").fractions == (0.25, 0.5, 1.0)
+    assert gpu.experiment("nvs_worldsheet").fractions == (0.25, 0.5, 1.0)

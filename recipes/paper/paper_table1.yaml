@@ -14,7 +14,9 @@ experiments:
   - {kind: source_star}
   - {kind: extrinsic_aug}
   - {kind: nvs, synthesizer: homography, fractions: [0.25, 0.5, 1.0]}
+  - {kind: nvs, synthesizer: worldsheet, fractions: [0.25, 0.5, 1.0]}   # the paper's "Ours"
   - {kind: nvs, name: nvs_multi, synthesizer: homography, fractions: [0.5], multi_rig: true}
   - {kind: oracle}
 synthesizers:
   homography: {name: homography, options: {}}
+  worldsheet: {name: worldsheet, options: {max_steps: 20000, batch_size: 8}}   # 33x33 in the paper: --set
