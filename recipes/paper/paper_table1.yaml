@@ -1,6 +1,10 @@
 # Table 1 of the paper at its scale: six targets, NVS at 25%, 50% and 100% of the source frames.
 include: base.yaml
 name: paper_table1_gpu
+
+data:
+  options:
+    lidar: true                  # the Worldsheet synthesizer's depth supervision
 rigs:
   targets:
     - {perturb: {pitch: -10}}
