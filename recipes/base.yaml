@@ -7,8 +7,11 @@ data:
   adapter: procedural        # the built-in procedural world: renders any rig, so oracles are possible
   options:                   # ProceduralWorld's constructor arguments (see its docstring)
     seed: 0                  # the towns and traffic; data does not depend on the top-level seed
-    scenes: {train: 8, test: 4}
-    frames_per_scene: 40     # at 10 Hz: 320 training and 160 test frames per rig
+    # Many short scenes, not a few long ones: 10 Hz frames of one scene are near duplicates, and
+    # LSS trained on 8 scenes of 40 frames memorised them (test IoU fell after 800 steps).
+    scenes: {train: 40, test: 16}
+    towns: {train: 4, test: 2}
+    frames_per_scene: 8      # at 10 Hz: 320 training and 128 test frames per rig
     lidar: false             # BEV training never reads lidar, so it is not rendered
   train_split: train         # training towns
   test_split: test           # other towns, never seen in training
@@ -23,6 +26,9 @@ grid:                        # front camera only: 50 m ahead, 25 m either side, 
   y: [-25.0, 25.0]
   resolution: 0.5
   classes: {vehicle: ["vehicle.*"]}
+  # A third of the labelled vehicle cells belong to vehicles the camera cannot see at all (behind
+  # the camera's field of view or fully hidden): they leave the loss and the IoU, as in CVT.
+  min_visibility: 0.1
 
 model:
   name: lss                  # Lift-Splat-Shoot; `cvt` is the other built-in model
@@ -39,6 +45,7 @@ train:
   num_workers: 0
   image_size: null           # use the rig's image size
   augment: false
+  flip: true                 # left-right mirrored samples: no viewpoint change, twice the scenes
 
 # Passed unchanged to lightning.Trainer: `--set trainer.accelerator=gpu --set trainer.devices=8
 # --set trainer.strategy=ddp` runs the same recipe on many GPUs.

@@ -3,11 +3,12 @@
 #   vrkit run recipes/pitch_sweep.yaml            # run (outputs in runs/pitch_sweep)
 #   vrkit run recipes/pitch_sweep.yaml --plan     # show the stages only
 #
-# CPU-sized for a two-core machine (base.yaml: one front camera at 176x96, 320 training and 160
-# test frames per rig from the procedural world). Five models of 800 steps of 8 frames each: the
-# source model, extrinsic augmentation, one multi-rig NVS model (homography) and oracles on two
-# targets. Measured on the shared development machine, LSS trains at about 1 s per step there,
-# so this is the most that fits; the oracles of the other targets are one --set away:
+# CPU-sized for a two-core machine (base.yaml: one front camera at 176x96, 320 training frames
+# from 40 scenes and 128 test frames per rig from other towns). Five models of 800 steps of 8
+# frames each: the source model, extrinsic augmentation, one multi-rig NVS model (homography) and
+# oracles on two targets; LSS takes about 0.15 s per step here (extrinsic augmentation about
+# twice that: it re-rasterises rotated boxes), so this is what fits in the 20-minute budget. The
+# oracles of the other targets are one --set away:
 #   --set 'experiments[4].targets=all'
 # Paper scale on GPUs: recipes/paper/pitch_sweep.yaml, or here e.g. --set train.max_steps=5000
 # --set trainer.accelerator=gpu --set trainer.devices=4.
