@@ -256,3 +256,16 @@ def test_transform_choice_counts_and_is_seeded():
     all_frames, targets = transform_choice(10, 1.0, 3, seed=0)
     assert all_frames.tolist() == list(range(10)) and set(targets.tolist()) <= {0, 1, 2}
     assert len(transform_choice(3, 0.01, 1, seed=0)[0]) == 1  # never zero frames
+
+
+def test_example_frames_are_spread_over_the_test_set(recipe_file, tmp_path):
+    from vrkit.runner.stages import EXAMPLES_FILE, example_indices
+
+    assert example_indices(10, 4) == [0, 3, 6, 9]
+    assert example_indices(3, 5) == [0, 1, 2] and example_indices(0, 4) == [] and example_indices(7, 0) == []
+    recipe, plan = load(recipe_file, ["experiments=[{kind: source}]", "outputs.examples=2"])
+    out = tmp_path / "out"
+    execute(plan, recipe, out, quiet=True)
+    saved = torch.load(stage_folders(plan, out)["evaluate/source/source"] / EXAMPLES_FILE, weights_only=True)
+    assert saved["index"] == [0, 5] and saved["prob"].shape[0] == 2  # first and last of the 6 frames
+    assert (out / "examples" / "bev_source.png").is_file()

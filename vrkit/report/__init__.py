@@ -101,7 +101,7 @@ def _b64(data: bytes) -> str:
 
 
 def _bev_examples(recipe: Recipe, found: dict[str, Any], limit: int) -> dict[str, bytes]:
-    """Per rig: the input image, the label and each method's prediction, for the first frames."""
+    """Per rig: the input image, the label and each method's prediction, for frames spread over the test set."""
     from vrkit.runner.data import load_prepared
 
     by_rig: dict[str, list] = {}
@@ -113,19 +113,22 @@ def _bev_examples(recipe: Recipe, found: dict[str, Any], limit: int) -> dict[str
         if prep is None or limit <= 0:
             continue
         data = load_prepared(prep)
+        saved = [torch.load(folder / "examples.pt", weights_only=True) for _, folder, _ in evals]
+        frames = [int(i) for i in saved[0].get("index", [])][:limit]
         rows = []
-        for k in range(min(limit, len(data["images"]))):
-            label = data["bev"][k, 0]
+        for k, f in enumerate(frames):
+            label = data["bev"][f, 0]
             bev = bev_picture(label)
-            tiles = [("input", camera_picture(data["images"][k], bev.shape[0])), ("label", bev)]
-            for stage, folder, _ in evals:
-                ex = torch.load(folder / "examples.pt", weights_only=True)
-                if len(ex["prob"]) > k:
+            tiles = [("input", camera_picture(data["images"][f], bev.shape[0])), ("label", bev)]
+            for (stage, folder, _), ex in zip(evals, saved):
+                if [int(i) for i in ex.get("index", [])][k:k + 1] == [f]:
                     name = stage.info.get("experiment", "?")
                     if stage.info.get("fraction") is not None:
                         name += f"@{stage.info['fraction']:g}"
                     tiles.append((name, bev_picture(label, ex["prob"][k, 0].float() / 255)))
             rows.append(example_row(tiles))
+        if not rows:
+            continue
         width = max(r.shape[1] for r in rows)
         rows = [np.concatenate([r, np.full((r.shape[0], width - r.shape[1], 3), 255, np.uint8)], 1) for r in rows]
         pictures[rig] = png(np.concatenate(rows, 0))

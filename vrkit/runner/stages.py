@@ -221,7 +221,7 @@ def _transform_examples(ctx, source, chosen, which, rigs, labels, out) -> None:
     adapter = _adapter(r)
     rendered = None
     ex: dict[str, Any] = {"source": [], "synthesized": [], "valid": [], "rendered": [], "target": []}
-    for k in range(min(TRANSFORM_EXAMPLES, len(chosen))):
+    for k in example_indices(len(chosen), TRANSFORM_EXAMPLES):
         i, t = int(chosen[k]), int(which[k])
         ex["source"].append(data_u8(source[i].images))
         ex["synthesized"].append(out["images"][k])
@@ -415,10 +415,10 @@ def run_evaluate(ctx: StageContext) -> dict[str, Any]:
     # Cells of objects below the visibility filter are neither hits nor misses (IGNORE_INDEX).
     metrics = [BinaryJaccardIndex(ignore_index=IGNORE_INDEX).to(device) for _ in range(len(names))]
     total_metric = BinaryJaccardIndex(ignore_index=IGNORE_INDEX).to(device)
-    keep = int(r.outputs.examples)
-    kept: list[torch.Tensor] = []
     loader = DataLoader(dataset, batch_size=max(1, min(16, spec.batch_size * 2)), shuffle=False)
     n, done = len(dataset), 0
+    wanted = example_indices(n, int(r.outputs.examples))
+    kept: dict[int, torch.Tensor] = {}
     with torch.inference_mode():
         for batch in loader:
             logits = model(batch["images"].to(device), batch["intrinsics"].to(device), batch["extrinsics"].to(device))
@@ -431,17 +431,25 @@ def run_evaluate(ctx: StageContext) -> dict[str, Any]:
             total_metric.update(prob, target)
             for c, m in enumerate(metrics):
                 m.update(prob[:, c], target[:, c])
-            if len(kept) < keep:
-                kept.extend(list((prob[: keep - len(kept)] * 255).round().to(torch.uint8).cpu()))
+            for i in wanted:
+                if done <= i < done + len(target):
+                    kept[i] = (prob[i - done] * 255).round().to(torch.uint8).cpu()
             done += len(target)
             ctx.progress(done, n)
     iou = {name: float(m.compute()) for name, m in zip(names, metrics)}
     result = {"iou": float(total_metric.compute()), "iou_per_class": iou, "frames": n, "classes": list(names),
               "calibration": "source" if calib_cams is not None else "own", "min_visibility": r.min_visibility}
     (ctx.out / METRICS_FILE).write_text(json.dumps(result, indent=2))
-    torch.save({"prob": torch.stack(kept) if kept else torch.zeros(0), "index": list(range(len(kept)))},
+    torch.save({"prob": torch.stack([kept[i] for i in wanted]) if wanted else torch.zeros(0), "index": wanted},
                ctx.out / EXAMPLES_FILE)
     return result
+
+
+def example_indices(n: int, count: int) -> list[int]:
+    """``count`` frames spread evenly over ``n`` (consecutive frames are one scene, one picture)."""
+    if n <= 0 or count <= 0:
+        return []
+    return sorted({int(round(v)) for v in np.linspace(0, n - 1, min(count, n))})
 
 
 RUNNERS: dict[str, Callable[[StageContext], dict[str, Any]]] = {
