@@ -394,6 +394,7 @@ class Tagged(Spec):
 # The recipe
 
 _options = Field(MapOf(AnyValue()), {}, "constructor keyword arguments of the plugin; checked against its signature")
+_adapter = Field(Str(), REQUIRED, "registered name of a 'datasets' plugin, e.g. procedural")
 
 
 def _plugin(kind: str, what: str) -> Section:
@@ -510,14 +511,14 @@ RECIPE = Section(
         "data": Field(
             Section(
                 {
-                    "adapter": Field(Str(), REQUIRED, "registered name of a 'datasets' plugin, e.g. procedural"),
+                    "adapter": _adapter,
                     "options": _options,
                     "train_split": Field(Str(), "train", "split used for training"),
                     "test_split": Field(Str(), "test", "split used for evaluation (unless data.test is set)"),
                     "test": Field(
                         Section(
                             {
-                                "adapter": Field(Str(), REQUIRED, "registered name of a 'datasets' plugin, e.g. procedural"),
+                                "adapter": _adapter,
                                 "options": _options,
                                 "split": Field(Str(), "test", "split the models are evaluated on"),
                                 "train_split": Field(Str(), "train", "split oracles train on (the target rigs' frames of this data)"),
