@@ -20,8 +20,9 @@ report     the whole run                                        outputs, experim
 ========== ==================================================== ===============================
 
 Prepared data does not depend on the recipe's ``seed``: the adapter's options fix the frames (give
-it its own seed option). It does depend on the ``grid``, which its BEV labels are rasterised on. Stage ids are readable paths (``train/oracle/pitch+4``); ``--only`` matches them
-with shell patterns. Identical work (say ``source`` and ``source_star`` both needing the source
+it its own seed option). It does depend on the ``grid``, which its BEV labels are rasterised on.
+Stage ids are readable paths (``train/oracle/pitch+4``); ``--only`` matches them with shell
+patterns. Identical work (say ``source`` and ``source_star`` both needing the source
 model) is one stage.
 
 A runner must use only a stage's ``inputs``, its ``info`` labels and its dependencies' outputs,
@@ -298,15 +299,14 @@ class _Builder:
 
     def experiment(self, exp: Experiment) -> list[str]:
         """Add the stages of one experiment; return its evaluate stage ids."""
-        source_train = f"prepare/{SOURCE}/train"
         info = {"experiment": exp.name, "kind": exp.kind}
-        if exp.kind != "oracle" and (exp.train or self.recipe.train).max_steps > 0:
-            source_train = self.prepare(SOURCE, "train")
+        # Oracles train on target frames, and a checkpoint evaluated as it is (max_steps 0) on none.
+        trains = (exp.train or self.recipe.train).max_steps > 0
+        source_train = self.prepare(SOURCE, "train") if trains and exp.kind != "oracle" else None
         evals = []
         if exp.kind in ("source", "source_star"):
-            # A checkpoint evaluated as it is (max_steps 0) needs no training frames.
-            trains = (exp.train or self.recipe.train).max_steps > 0
-            model = self.train(f"train/{exp.name}", exp, [source_train] if trains else [], {"mode": "source"}, info)
+            deps = [source_train] if source_train else []
+            model = self.train(f"train/{exp.name}", exp, deps, {"mode": "source"}, info)
             if exp.kind == "source":
                 if self.recipe.data.cross_domain:  # the same model on its own kind of data: the domain gap
                     evals.append(self.evaluate(f"evaluate/{exp.name}/{TRAIN_DATA}", model, SOURCE, exp, domain="train"))
