@@ -135,3 +135,154 @@ def test_device_and_dtype_follow_the_inputs():
     out = render_mesh(verts, faces, texture(dtype=torch.float64), CAM, CAM, pose(dtype=torch.float64), (H, W))
     assert out.image.dtype == torch.float64 and out.depth.dtype == torch.float64
     assert out.face.dtype == torch.int64 and out.mask.dtype == torch.bool
+
+
+# -- the rasterizer against a brute-force reference -------------------------------------------------
+
+
+def reference_faces(screen, depth, faces, size, keep=None, margin=1e-4):
+    """Every (pixel, triangle) pair in float64: ``(strict [B, P, F], loose [B, P, F], z [B, P, F])``.
+
+    ``strict``: the pixel centre is inside by a margin; ``loose``: inside or within the margin of an
+    edge (where the rasterizer may go either way); ``z``: the triangle's depth there (1/z interpolated).
+    """
+    H, W = size
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    p = torch.stack([u.reshape(-1), v.reshape(-1)], -1)[None, :, None]  # [1, P, 1, 2]
+    s = screen.double()[:, faces][:, None]  # [B, 1, F, 3, 2]
+    zf = depth.double()[:, faces][:, None]  # [B, 1, F, 3]
+    a, b, c = s[..., 0, :], s[..., 1, :], s[..., 2, :]
+
+    def cross(o, q, r):
+        return (q[..., 0] - o[..., 0]) * (r[..., 1] - o[..., 1]) - (q[..., 1] - o[..., 1]) * (r[..., 0] - o[..., 0])
+
+    area = cross(a, b, c)
+    lam = torch.stack([cross(p, b, c), cross(a, p, c), cross(a, b, p)], -1) / area[..., None]
+    valid = (zf > 0).all(-1) & (area.abs() > 1e-9)
+    if keep is not None:
+        valid = valid & keep[:, None]
+    strict = valid & (lam > margin).all(-1)
+    loose = valid & (lam > -margin).all(-1)
+    z = 1.0 / (lam / zf).sum(-1)
+    return strict, loose, z
+
+
+def check_against_reference(screen, depth, faces, size, keep=None):
+    face = rasterize(screen, depth, faces, size, keep).reshape(screen.shape[0], -1)
+    strict, loose, z = reference_faces(screen, depth, faces, size, keep)
+    inf = torch.tensor(float("inf"), dtype=torch.float64)
+    nearest = torch.where(strict, z, inf).amin(-1)  # [B, P] nearest strictly covering triangle
+    got = face.clamp_min(0)
+    got_loose = loose.gather(-1, got[..., None])[..., 0]
+    got_z = z.gather(-1, got[..., None])[..., 0]
+    drawn = face >= 0
+    # A pixel strictly inside some triangle is drawn; one in no triangle (even loosely) is not.
+    assert (drawn | ~strict.any(-1)).all()
+    assert (~drawn | loose.any(-1)).all()
+    # What is drawn covers the pixel and is the nearest (up to ties within float32 precision).
+    assert got_loose[drawn].all()
+    assert (got_z <= nearest * (1 + 1e-4))[drawn].all()
+    # Away from edges and ties the answer is unique: it must be exactly the reference's.
+    clear = (strict == loose).all(-1)
+    z_strict = torch.where(strict, z, inf)
+    two = torch.cat([z_strict, inf.expand(*z_strict.shape[:-1], 1)], -1).topk(2, -1, largest=False).values
+    unique = clear & (two[..., 1] > two[..., 0] * (1 + 1e-3))
+    expected = torch.where(strict.any(-1), z_strict.argmin(-1), torch.full_like(face, -1))
+    decided = unique | (clear & ~strict.any(-1))
+    assert (face == expected)[decided].all()
+    return face, decided
+
+
+def test_rasterizer_matches_brute_force_on_random_triangle_soups():
+    gen = torch.Generator().manual_seed(3)
+    for trial in range(6):
+        B, n_tri, H, W = 2, 12, 14, 19
+        screen = torch.rand(B, 3 * n_tri, 2, generator=gen) * torch.tensor([W * 1.3, H * 1.3]) - torch.tensor([W * 0.15, H * 0.15])
+        if trial % 2:
+            screen = screen.round()  # integer vertices: edges and corners through pixel centres
+        depth = 1.0 + 20.0 * torch.rand(B, 3 * n_tri, generator=gen)
+        depth[:, 4] = -1.0  # a vertex behind the camera drops its triangle
+        faces = torch.arange(3 * n_tri).reshape(n_tri, 3)
+        keep = torch.rand(B, n_tri, generator=gen) > 0.2
+        face, decided = check_against_reference(screen, depth, faces, (H, W), keep if trial % 3 == 0 else None)
+        assert decided.float().mean() > 0.6  # most pixels have one clear answer: the test has teeth
+        assert not (face == 1).any()  # triangle 1 has vertex 4, behind the camera
+        assert len(face[0].unique()) > 6  # many triangles are drawn, occluding each other
+
+
+def test_rasterizer_lattice_has_no_cracks_and_occludes():
+    # A lattice with integer vertices: shared edges pass exactly through pixel centres.
+    rows, cols, H, W = 5, 7, 13, 19
+    faces = lattice_faces(rows, cols)
+    pix = lattice_pixels(rows, cols, 18, 12) + 0.5  # vertices at integer pixels 0 .. 18, 0 .. 12
+    gen = torch.Generator().manual_seed(0)
+    jitter = torch.randint(-1, 2, (rows, cols, 2), generator=gen).float()
+    jitter[[0, -1], :, 1] = 0
+    jitter[:, [0, -1], 0] = 0
+    sheet = (pix + jitter).reshape(1, -1, 2)
+    depth = 5.0 + torch.rand(1, rows * cols, generator=gen)
+    face, _ = check_against_reference(sheet, depth, faces, (H, W))
+    assert (face >= 0).all()  # the sheet covers its whole rectangle: no pixel falls through an edge
+    # A second, nearer sheet over part of the image occludes the first; a farther one does not.
+    small = lattice_pixels(3, 4, 8, 6).reshape(1, -1, 2) + 3.0
+    for z_small, wins in ((2.0, True), (50.0, False)):
+        screen = torch.cat([sheet, small], 1)
+        z = torch.cat([depth, torch.full((1, 12), z_small)], 1)
+        both = torch.cat([faces, lattice_faces(3, 4) + rows * cols])
+        face, _ = check_against_reference(screen, z, both, (H, W))
+        inner = face.reshape(H, W)[4:8, 4:10]
+        assert ((inner >= len(faces)) == wins).all()
+
+
+def test_rasterizer_big_and_small_triangles_in_several_passes(monkeypatch):
+    import vrkit.render.mesh as mesh
+
+    monkeypatch.setattr(mesh, "_MAX_PAIRS", 50)  # many passes, and blocks larger than a pass
+    gen = torch.Generator().manual_seed(5)
+    big = torch.tensor([[[-5.0, -5.0], [40.0, -2.0], [-3.0, 30.0]]])
+    small = torch.rand(1, 30, 2, generator=gen) * 4 + torch.rand(1, 10, 1, 2, generator=gen).repeat(1, 1, 3, 1).reshape(1, 30, 2) * 18
+    screen = torch.cat([big, small], 1)
+    depth = torch.cat([torch.full((1, 3), 30.0), 1 + torch.rand(1, 30, generator=gen)], 1)
+    faces = torch.arange(33).reshape(11, 3)
+    face, _ = check_against_reference(screen, depth, faces, (20, 22))
+    assert (face == 0).float().mean() > 0.5 and (face > 0).any()
+
+
+class _AnyModel:
+    """A camera model the renderer does not recognise: forces its generic (model.project) path."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def project(self, x):
+        return self.model.project(x)
+
+    def unproject(self, uv):
+        return self.model.unproject(uv)
+
+
+def test_pinhole_fast_path_equals_the_generic_path_with_gradients():
+    torch.manual_seed(2)
+    src = PinholeModel(30.0, 28.0, 19.5, 11.5)
+    tgt = PinholeModel(26.0, 27.0, 18.0, 12.5)
+    depth = (3.0 + 10.0 * torch.rand(2, 4, 6, dtype=torch.float64)).requires_grad_()
+    raw = (0.5 * torch.randn(2, 4, 6, 2, dtype=torch.float64)).requires_grad_()
+    T = torch.cat([pose(torch.as_tensor(rotation_y(0.08)), (0.4, -0.2, 0.3), dtype=torch.float64),
+                   pose(torch.as_tensor(rotation_y(-0.05)), (-0.3, 0.1, -0.2), dtype=torch.float64)])
+    tex = texture(2, torch.float64)
+    weights = torch.rand(2, 4, H, W, dtype=torch.float64)
+    outs = []
+    # Item 1 renders into another camera: per-item target models, and per-item source ones.
+    tgt2 = PinholeModel(33.0, 30.0, 20.5, 10.0)
+    for s_model, t_model in (([src, src], [tgt, tgt2]), ([_AnyModel(src)] * 2, [_AnyModel(tgt), _AnyModel(tgt2)])):
+        verts, faces = lattice_mesh(src, depth, bounded_offsets(raw, W, H), W, H)
+        out = render_mesh(verts, faces, tex, s_model, t_model, T, (H, W))
+        loss = (torch.cat([out.image, out.depth], 1) * weights).sum()
+        outs.append((out, *torch.autograd.grad(loss, (depth, raw))))
+    (a, ga, ra), (b, gb, rb) = outs
+    assert a.mask.float().mean() > 0.5
+    assert torch.equal(a.face, b.face) and torch.equal(a.mask, b.mask)
+    torch.testing.assert_close(a.image, b.image, atol=1e-9, rtol=0)
+    torch.testing.assert_close(a.depth, b.depth, atol=1e-9, rtol=1e-9)
+    torch.testing.assert_close(ga, gb, atol=1e-8, rtol=1e-7)
+    torch.testing.assert_close(ra, rb, atol=1e-8, rtol=1e-7)

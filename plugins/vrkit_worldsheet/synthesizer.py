@@ -193,8 +193,8 @@ class WorldsheetSynthesizer(LatticeMeshSynthesizer):
             of each vertex (an extra of vrkit's, not the paper's; it speeds up short trainings).
         backbone, backbone_size, width: the predictor (see :func:`vrkit.nn.build_backbone`).
         lr, weight_decay, batch_size: AdamW and the loader (Worldsheet: 1e-4, 1e-5).
-        max_steps: training steps (default 1000); None leaves the length to the Trainer's own
-            ``max_steps`` / ``max_epochs`` (a recipe's trainer block cannot set max_steps).
+        max_steps: training steps (default 1000) unless the ``trainer`` given to :meth:`fit` sets
+            its own ``max_steps``; None leaves the length to the Trainer's ``max_epochs``.
         offset_weight, smooth_weight, depth_weight: regularisers (offset L2 in cells, Laplacian of
             inverse depth) and the lidar loss weight.
         init_depth: the untrained network's depth (metres).

@@ -177,7 +177,8 @@ def fit_worldsheet(synth, frames: Sequence[Frame], trainer: dict[str, Any]) -> N
         data._rig_index(data.frames[data.items[i][0]].rig)
     loader = DataLoader(data, batch_size=min(synth.optim["batch_size"], len(data)), shuffle=True, collate_fn=_collate, num_workers=0)
     kwargs = {"logger": False, "enable_checkpointing": False, "enable_model_summary": False, "gradient_clip_val": 5.0, **trainer}
-    if synth.optim["max_steps"] is not None:
+    # A trainer that sets its own length (the conformance kit's few steps) wins over the option.
+    if synth.optim["max_steps"] is not None and "max_steps" not in trainer:
         kwargs.update(max_steps=synth.optim["max_steps"], max_epochs=-1)
     module = WorldsheetModule(synth, data.rigs)
     synth.net.train()
