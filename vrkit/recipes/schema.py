@@ -417,7 +417,7 @@ TRAIN = Section(
         "schedule": Field(Str(choices=("constant", "cosine", "onecycle")), "cosine", "learning-rate schedule"),
         "loss": Field(Str(choices=("bce", "focal")), "bce", "per-cell loss on the BEV logits"),
         "pos_weight": Field(Float(min=0, min_open=True), 2.0, "weight of positive cells in the loss"),
-        "max_steps": Field(Int(min=0), 1000, "optimisation steps per model (0: evaluate model.checkpoint untrained)"),
+        "max_steps": Field(Int(min=0), 1000, "optimisation steps per model (0: evaluate model.checkpoint as it is)"),
         "num_workers": Field(Int(min=0), 0, "data-loader worker processes"),
         "image_size": Field(
             ListOf(Int(min=1), length=2),
