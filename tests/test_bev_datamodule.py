@@ -186,3 +186,16 @@ def test_rasterize_values_give_the_most_visible_box_per_cell():
     # Cell centres at x = i + 0.5: the first box covers cells 1-4, the second 2-5 (edges inclusive).
     assert out[1, 5] == pytest.approx(0.2) and out[2, 5] == pytest.approx(0.7) and out[5, 5] == pytest.approx(0.7)
     assert out[6, 5] == 0 and float(out.max()) == pytest.approx(0.7)  # the third box lies off the grid
+
+
+def test_labels_and_visibility_in_one_pass_equal_the_two_maps():
+    from vrkit.training import visibility_map
+    from vrkit.training.datamodule import labels_and_visibility
+
+    grid = BEVGrid(x=(0.0, 10.0), y=(-5.0, 5.0), resolution=0.5)
+    boxes = Boxes3D.from_yaw([[3.0, 0.0, 0.5], [4.0, 0.5, 0.5], [6.0, -2.0, 0.5]], [[3.0, 1.6, 1.0]] * 3, [0.0, 0.3, 0.0],
+                             ["vehicle.car"] * 3, visibility=[0.0, 0.7, 0.4])
+    bev, vis = labels_and_visibility(grid, boxes)
+    assert torch.equal(bev, grid.rasterize(boxes)) and bev.sum() > 0
+    assert torch.allclose(vis, visibility_map(grid, boxes))
+    assert float(vis[bev > 0].min()) == 0.0  # an unseen box is still labelled, with visibility 0

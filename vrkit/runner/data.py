@@ -35,7 +35,7 @@ from vrkit.data.frame import Frame
 from vrkit.errors import DataError
 from vrkit.rig import RigSpec
 from vrkit.training.augment import MIRROR_CAMERA, MIRROR_EGO, flip_matrix, resize_crop_matrix
-from vrkit.training.datamodule import frame_calibration, visibility_map
+from vrkit.training.datamodule import frame_calibration, labels_and_visibility
 
 __all__ = ["FRAMES_FILE", "pack_frames", "save_prepared", "load_prepared", "PreparedFrames", "PreparedSamples",
            "rig_calibration", "mirror_sample"]
@@ -90,8 +90,9 @@ def pack_frames(
         any_valid |= frame.valid is not None
         cols["intrinsics"].append(torch.from_numpy(K))
         cols["extrinsics"].append(torch.from_numpy(E))
-        cols["bev"].append(grid.rasterize(frame.boxes).to(torch.uint8))
-        cols["visibility"].append(visibility_map(grid, frame.boxes).to(torch.float16))
+        bev, visibility = labels_and_visibility(grid, frame.boxes)
+        cols["bev"].append(bev.to(torch.uint8))
+        cols["visibility"].append(visibility.to(torch.float16))
         cols["ego_pose"].append(torch.from_numpy(np.asarray(frame.ego_pose, dtype=np.float64)))
         cols["boxes"].append(_boxes_to_dict(frame.boxes))
         cols["tokens"].append(str(frame.token))

@@ -38,7 +38,18 @@ from vrkit.training.augment import (
     warp_images,
 )
 
-__all__ = ["BEVFrameDataset", "BEVDataModule", "visibility_map", "frame_calibration"]
+__all__ = ["BEVFrameDataset", "BEVDataModule", "visibility_map", "labels_and_visibility", "frame_calibration"]
+
+
+def labels_and_visibility(grid: BEVGrid, boxes: Boxes3D) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(grid.rasterize(boxes), visibility_map(grid, boxes))`` in one rasterisation.
+
+    A cell's largest ``1 + visibility`` is 0 off every box and ``1 + v`` on boxes whose most
+    visible one has visibility ``v``, so both maps come from one pass.
+    """
+    both = grid.rasterize(boxes, values=boxes.visibility.float() + 1.0)
+    labels = (both > 0).to(torch.float32)
+    return labels, (both - 1.0).clamp_min(0.0)
 
 
 def visibility_map(grid: BEVGrid, boxes: Boxes3D) -> torch.Tensor:
@@ -138,12 +149,13 @@ class BEVFrameDataset(Dataset):
             K = np.stack([a @ k for a, k in zip(A, K)])
         identity = out_size == in_size and all(np.allclose(a, np.eye(3)) for a in A)
         images = frame.images.float() if identity else warp_images(frame.images.float(), A, out_size)
+        bev, visibility = labels_and_visibility(self.grid, boxes)
         return {
             "images": images,
             "intrinsics": torch.from_numpy(K).float(),
             "extrinsics": torch.from_numpy(E).float(),
-            "bev": self.grid.rasterize(boxes),
-            "visibility": visibility_map(self.grid, boxes),
+            "bev": bev,
+            "visibility": visibility,
         }
 
 
