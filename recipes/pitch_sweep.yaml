@@ -4,11 +4,11 @@
 #   vrkit run recipes/pitch_sweep.yaml --plan     # show the stages only
 #
 # CPU-sized for a two-core machine (base.yaml: one front camera at 176x96, 320 training frames
-# from 40 scenes and 128 test frames per rig from other towns). Five models of 800 steps of 8
+# from 40 scenes and 96 test frames per rig from other towns). Five models of 700 steps of 8
 # frames each: the source model, extrinsic augmentation, one multi-rig NVS model (homography) and
-# oracles on two targets; LSS takes about 0.15 s per step here (extrinsic augmentation about
-# twice that: it re-rasterises rotated boxes), so this is what fits in the 20-minute budget. The
-# oracles of the other targets are one --set away:
+# oracles on two targets. LSS takes about 0.2 s per step here (extrinsic augmentation a quarter
+# more: it re-rasterises rotated boxes) and rendering about 7 minutes, so this is what fits in
+# the 20-minute budget. The oracles of the other targets are one --set away:
 #   --set 'experiments[4].targets=all'
 # Paper scale on GPUs: recipes/paper/pitch_sweep.yaml, or here e.g. --set train.max_steps=5000
 # --set trainer.accelerator=gpu --set trainer.devices=4.
@@ -28,7 +28,7 @@ model:
 
 train:
   batch_size: 8
-  max_steps: 800
+  max_steps: 700
   lr: 3.0e-3                 # LSS from scratch: 1e-3 with cosine decay learned nothing in 450 steps,
   schedule: onecycle         # 3e-3 one-cycle reached IoU 0.43 in 1000 (benchmarks/bench_bev_training.py)
 
