@@ -361,7 +361,7 @@ def _check_steps(cfg: dict, experiments: Sequence[Experiment], checkpoint: Check
     """``max_steps: 0`` evaluates a checkpoint as it is: only meaningful with one, and only for models
     that need no training of their own (source, source_star)."""
     for i, exp in enumerate(experiments):
-        if exp.train is None or exp.train.max_steps > 0:
+        if exp.train.max_steps > 0:
             continue
         own = cfg["experiments"][i]["train"].get("max_steps") is not None
         where = ("experiments", i, "train", "max_steps") if own else ("train", "max_steps")

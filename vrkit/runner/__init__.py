@@ -119,6 +119,7 @@ def execute(
     if reused and not quiet:
         progress._print(f"{len(reused)} of {len(plan)} stages already done in {out / STAGES_DIR}; {len(todo)} to run")
     ran: list[str] = []
+    adapters: dict[str, Any] = {}  # one instance of each data set for the whole run
     t0 = time.perf_counter()
     for stage in todo:
         progress.start(stage.id, stage.kind)
@@ -132,7 +133,7 @@ def execute(
             ran.append(stage.id)
             continue
         tmp = store.begin(stage.kind, stage.id, stage.key)
-        ctx = StageContext(recipe, stage, {d: folders[d] for d in stage.deps}, tmp, progress.update)
+        ctx = StageContext(recipe, stage, {d: folders[d] for d in stage.deps}, tmp, progress.update, adapters=adapters)
         try:
             summary = RUNNERS[stage.kind](ctx)
         except OSError as err:

@@ -56,6 +56,9 @@ class StageContext:
     out: Path
     progress: Callable[[int, int], None] = lambda done, total: None
     cache: dict[str, Any] = field(default_factory=dict)
+    #: Data adapters by domain, shared by the stages of one run: building one may index a whole
+    #: data set (nuScenes tables, a benchmark tree), which no stage should repeat.
+    adapters: dict[str, Any] = field(default_factory=dict)
 
     def dep(self, kind: str, index: int = 0) -> Path:
         """The folder of the ``index``-th dependency of ``kind``."""
@@ -63,6 +66,13 @@ class StageContext:
         if len(found) <= index:
             raise ConfigError(f"stage {self.stage.id!r} has no {kind} dependency #{index}")
         return found[index]
+
+    def adapter(self, domain: str = "train"):
+        """The data adapter of ``domain`` (``"train"`` or ``"eval"``), built once per run."""
+        key = domain if self.recipe.data.cross_domain else "train"
+        if key not in self.adapters:
+            self.adapters[key] = _adapter(self.recipe, key)
+        return self.adapters[key]
 
     def prepared(self, folder: Path) -> dict[str, Any]:
         key = str(folder)
@@ -115,7 +125,7 @@ def served_rig(adapter, recipe: Recipe, label: str):
 def run_prepare(ctx: StageContext) -> dict[str, Any]:
     r, info = ctx.recipe, ctx.stage.info
     domain = info.get("domain", "train")
-    adapter, where = _adapter(r, domain), _data_key(r, domain)
+    adapter, where = ctx.adapter(domain), _data_key(r, domain)
     split, label = info["split"], info["rig"]
     if split not in adapter.splits():
         raise DataError(f"{where} {r.data.adapter_for(domain).name!r} has no split {split!r}; it offers {list(adapter.splits())}")
@@ -134,17 +144,17 @@ def run_prepare(ctx: StageContext) -> dict[str, Any]:
 # -- fit ---------------------------------------------------------------------------------------
 
 
-def source_train_frames(recipe: Recipe):
+def source_train_frames(ctx: StageContext):
     """The source training frames as the adapter serves them, with everything a synthesizer may
     need that prepared data leaves out (temporal neighbours, lidar, depth, semantics)."""
-    adapter = _adapter(recipe, "train")
-    return adapter.frames(recipe.data.train_split, served_rig(adapter, recipe, SOURCE))
+    adapter = ctx.adapter("train")
+    return adapter.frames(ctx.recipe.data.train_split, served_rig(adapter, ctx.recipe, SOURCE))
 
 
 def run_fit(ctx: StageContext) -> dict[str, Any]:
     name = ctx.stage.info["synthesizer"]
     ref = ctx.recipe.synthesizers[name]
-    frames = source_train_frames(ctx.recipe)
+    frames = source_train_frames(ctx)
     if len(frames) == 0:
         raise DataError(f"synthesizer {name!r} needs fitting but the source training split has no frames")
     synth = ref.create()
@@ -184,12 +194,12 @@ def run_transform(ctx: StageContext) -> dict[str, Any]:
     name = info["synthesizer"]
     synth = _synthesizer(ctx, name)
     data = ctx.prepared(ctx.dep("prepare"))
-    source = source_train_frames(r)
+    source = source_train_frames(ctx)
     if len(source) != len(data["images"]):
         raise DataError(f"{ctx.stage.id}: the adapter now serves {len(source)} source training frames, the prepared "
                         f"set has {len(data['images'])}; its data changed under the same options")
     labels = list(info["targets"])
-    rigs = [_target_rig(r, t) for t in labels]
+    rigs = [_target_rig(ctx, t) for t in labels]
     chosen, which = transform_choice(len(source), float(info["fraction"]), len(rigs), r.seed)
     total = len(chosen)
 
@@ -206,19 +216,19 @@ def run_transform(ctx: StageContext) -> dict[str, Any]:
     return {"frames": total, "of": len(source), "targets": labels}
 
 
-def _target_rig(recipe: Recipe, label: str):
+def _target_rig(ctx: StageContext, label: str):
     """The rig frames are synthesized into: the evaluation data's exact calibration of the target
     where it serves one (recorded viewpoints), else the recipe's rig."""
     try:
-        return served_rig(_adapter(recipe, "eval"), recipe, label)
+        return served_rig(ctx.adapter("eval"), ctx.recipe, label)
     except UnsupportedRigError:
-        return recipe.rig(label)
+        return ctx.recipe.rig(label)
 
 
 def _transform_examples(ctx, source, chosen, which, rigs, labels, out) -> None:
     """Source view, synthesized view and (renderable data) the rendered target view of a few frames."""
     r = ctx.recipe
-    adapter = _adapter(r)
+    adapter = ctx.adapter("train")
     rendered = None
     ex: dict[str, Any] = {"source": [], "synthesized": [], "valid": [], "rendered": [], "target": []}
     for k in example_indices(len(chosen), TRANSFORM_EXAMPLES):
@@ -371,10 +381,9 @@ def _remove(path: Path) -> None:
 
 def load_model(recipe: Recipe, folder: Path):
     """The trained model of a train stage folder, rebuilt from the recipe and its state dict."""
-    model = build_model(recipe)
-    blob = torch.load(Path(folder) / MODEL_FILE, weights_only=True, map_location="cpu")
-    model.load_state_dict(blob["state_dict"])
-    return model
+    from vrkit.training import load_weights
+
+    return load_weights(build_model(recipe), Path(folder) / MODEL_FILE, expected=recipe.model.name)
 
 
 # -- evaluate ----------------------------------------------------------------------------------
@@ -402,7 +411,7 @@ def run_evaluate(ctx: StageContext) -> dict[str, Any]:
     calib_cams = stage.inputs.get("calibration")
     calibration, calib_rig = None, None
     if calib_cams is not None:  # source*: the calibration the source model was trained with
-        calib_rig = served_rig(_adapter(r, "train"), r, SOURCE)
+        calib_rig = served_rig(ctx.adapter("train"), r, SOURCE)
         calibration = rig_calibration(calib_rig, _native_size(data))
     size = tuple(spec.image_size) if spec.image_size else None
     if size is None or size == _native_size(data):
