@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from vrkit.report import plot_series
-from vrkit.report.figures import bev_picture, delta_plot
+from vrkit.report.figures import IGNORED_GREY, bev_picture, delta_plot
 from vrkit.report.tables import MIN_GAP, add_gap, make_rows, markdown_table, rows_to_csv
 
 
@@ -84,3 +84,15 @@ def test_bev_picture_is_forward_up_left_left():
     prob[0, 29] = 0.9  # a false positive nearest, farthest left
     img = bev_picture(label, prob, scale=1)
     assert tuple(img[19, 0]) == (230, 50, 50) and tuple(img[0, 0]) == (60, 120, 255)
+
+
+def test_bev_picture_greys_cells_left_out_of_the_iou():
+    label = torch.zeros(20, 30)
+    label[19, 29] = label[10, 15] = 1
+    ignored = torch.zeros(20, 30, dtype=torch.bool)
+    ignored[19, 29] = True  # a vehicle no camera sees
+    prob = torch.zeros(20, 30)
+    img = bev_picture(label, prob, scale=1, ignored=ignored)
+    assert tuple(img[0, 0]) == IGNORED_GREY  # grey, not a blue miss
+    assert tuple(img[9, 14]) == (60, 120, 255)  # the visible vehicle is still a miss
+    assert tuple(bev_picture(label, scale=1, ignored=ignored)[0, 0]) == IGNORED_GREY

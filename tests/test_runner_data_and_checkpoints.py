@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -14,6 +15,7 @@ from vrkit.data import BEVGrid
 from vrkit.errors import ConfigError, DataError, UnsupportedRigError
 from vrkit.recipes import build_plan, load_recipe
 from vrkit.recipes.plan import TRAIN_DATA
+from vrkit.report.figures import IGNORED_GREY
 from vrkit.runner import execute, stage_folders
 from vrkit.runner.data import load_prepared
 from vrkit.runner.stages import MODEL_FILE
@@ -320,6 +322,9 @@ def test_the_visibility_filter_leaves_unseen_objects_out_of_the_iou(recipe_file,
     assert iou == pytest.approx(expected, rel=1e-5)
     if threshold == 0.5:  # both less visible cars are out: a different number than without the filter
         assert float(ignored.sum()) > 0 and iou != pytest.approx(float(bev.sum()) / bev.numel())
+    # The report's example pictures grey exactly the cells left out.
+    picture = cv2.imread(str(out / "examples" / "bev_source.png"))[..., ::-1]
+    assert bool((picture == IGNORED_GREY).all(-1).any()) == bool(ignored.any())
 
 
 def test_the_grid_is_part_of_the_prepared_data_key(recipe_file):

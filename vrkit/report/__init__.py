@@ -103,6 +103,7 @@ def _b64(data: bytes) -> str:
 def _bev_examples(recipe: Recipe, found: dict[str, Any], limit: int) -> dict[str, bytes]:
     """Per rig: the input image, the label and each method's prediction, for frames spread over the test set."""
     from vrkit.runner.data import load_prepared
+    from vrkit.training.task import counted_cells
 
     by_rig: dict[str, list] = {}
     for stage, folder, metrics, prep in found["evaluate"]:
@@ -118,14 +119,17 @@ def _bev_examples(recipe: Recipe, found: dict[str, Any], limit: int) -> dict[str
         rows = []
         for k, f in enumerate(frames):
             label = data["bev"][f, 0]
-            bev = bev_picture(label)
+            ignored = None
+            if recipe.min_visibility > 0:
+                ignored = ~counted_cells(label, data["visibility"][f, 0].float(), recipe.min_visibility)
+            bev = bev_picture(label, ignored=ignored)
             tiles = [("input", camera_picture(data["images"][f], bev.shape[0])), ("label", bev)]
             for (stage, folder, _), ex in zip(evals, saved):
                 if [int(i) for i in ex.get("index", [])][k:k + 1] == [f]:
                     name = stage.info.get("experiment", "?")
                     if stage.info.get("fraction") is not None:
                         name += f"@{stage.info['fraction']:g}"
-                    tiles.append((name, bev_picture(label, ex["prob"][k, 0].float() / 255)))
+                    tiles.append((name, bev_picture(label, ex["prob"][k, 0].float() / 255, ignored=ignored)))
             rows.append(example_row(tiles))
         if not rows:
             continue
@@ -228,6 +232,13 @@ def _visibility_note(recipe: Recipe) -> str:
             "(grid.min_visibility): nothing in the images shows them.")
 
 
+def _example_legend(recipe: Recipe) -> str:
+    legend = "white: hit, red: false positive, blue: miss"
+    if recipe.min_visibility > 0:
+        legend += ", grey: not scored (grid.min_visibility)"
+    return legend
+
+
 def _domain_lines(meta: dict) -> list[str]:
     g = meta.get("domain")
     if not g:
@@ -263,7 +274,7 @@ def _markdown(recipe, rows, table, meta, plots, examples, nvs) -> str:
     if plots:
         lines += ["## Plots", ""] + [f"![IoU against {d}](plots/iou_vs_{d}.png)" for d in plots] + [""]
     if examples:
-        lines += ["## Examples: input, label, predictions (white: hit, red: false positive, blue: miss)", ""]
+        lines += [f"## Examples: input, label, predictions ({_example_legend(recipe)})", ""]
         lines += [f"![{r}](examples/bev_{r}.png)" for r in examples] + [""]
     if nvs:
         lines += ["## View synthesis: source, synthesized, rendered target", ""]
@@ -304,7 +315,7 @@ def _html(recipe, table, rows, meta, plots, examples, nvs) -> str:
     if plots:
         parts.append("<h2>Plots</h2>" + "".join(f"<img alt='IoU against {d}' src='{_b64(b)}'>" for d, b in plots.items()))
     if examples:
-        parts.append("<h2>Examples</h2><p>Input, label, predictions (white: hit, red: false positive, blue: miss).</p>")
+        parts.append(f"<h2>Examples</h2><p>Input, label, predictions ({html.escape(_example_legend(recipe))}).</p>")
         parts += [f"<h3>{html.escape(r)}</h3><img alt='{html.escape(r)}' src='{_b64(b)}'>" for r, b in examples.items()]
     if nvs:
         parts.append("<h2>View synthesis</h2><p>Source view, synthesized view, rendered target view.</p>")

@@ -20,7 +20,7 @@ import torch
 
 from vrkit.recipes.schema import ROTATION_DELTAS
 
-__all__ = ["delta_plot", "bev_picture", "camera_picture", "example_row", "png", "label_strip"]
+__all__ = ["IGNORED_GREY", "delta_plot", "bev_picture", "camera_picture", "example_row", "png", "label_strip"]
 
 _UNITS = {k: "deg" for k in ROTATION_DELTAS}
 
@@ -69,9 +69,16 @@ def _bev_view(x: torch.Tensor | np.ndarray) -> np.ndarray:
     return a[::-1, ::-1]
 
 
-def bev_picture(label: torch.Tensor, prob: torch.Tensor | None = None, scale: int = 2) -> np.ndarray:
+#: Colour of the cells the visibility filter leaves out of the loss and the IoU.
+IGNORED_GREY = (110, 110, 110)
+
+
+def bev_picture(label: torch.Tensor, prob: torch.Tensor | None = None, scale: int = 2,
+                ignored: torch.Tensor | None = None) -> np.ndarray:
     """An RGB picture of one BEV channel ``[X, Y]``: the label alone (white), or with a prediction
-    (probability ``[X, Y]``, > 0.5 counts): true positives white, false positives red, misses blue."""
+    (probability ``[X, Y]``, > 0.5 counts): true positives white, false positives red, misses blue.
+    Cells in the bool mask ``ignored [X, Y]`` are grey whatever was predicted there: they are not
+    scored, so colouring them as hits or misses would misread the IoU."""
     lab = _bev_view(label) > 0.5
     img = np.full(lab.shape + (3,), 40, np.uint8)
     if prob is None:
@@ -84,6 +91,8 @@ def bev_picture(label: torch.Tensor, prob: torch.Tensor | None = None, scale: in
         img[pred & lab] = (255, 255, 255)
         img[pred & ~lab] = (230, 50, 50)
         img[~pred & lab] = (60, 120, 255)
+    if ignored is not None:
+        img[_bev_view(ignored) > 0.5] = IGNORED_GREY
     img = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
     # The ego position (bottom centre for a grid starting at x = 0) as a small marker.
     h, w = img.shape[:2]
