@@ -90,3 +90,19 @@ def test_frames_pickle_for_data_loader_workers():
     first = frames[0]
     again = pickle.loads(pickle.dumps(frames))
     assert len(again) == len(frames) and torch.equal(again[0].images, first.images)
+
+
+def test_vehicles_keep_their_part_colours_in_one_mesh_each():
+    from vrkit.render.usd import read_stage
+    from vrkit_procedural import scene_stage
+    from vrkit_procedural.shapes import _GLASS
+
+    world = ProceduralWorld(**SMALL)
+    contents = read_stage(scene_stage(world.scene_specs("train")[0], world.source_rig()), class_table=CLASS_TABLE)
+    cars = [o for o in contents.scene.objects if o.category.startswith("vehicle")]
+    assert cars
+    palettes = [{tuple(c) for c in np.round(np.asarray(car.mesh.colors, dtype=float).reshape(-1, 3), 3)} for car in cars]
+    for colours in palettes:
+        assert len(colours) >= 3 and (0.5, 0.5, 0.5) not in colours  # body, glass, tyres: not the default grey
+    assert sum(tuple(np.round(_GLASS, 3)) in colours for colours in palettes) >= len(cars) // 2
+    assert len({o.name.split("#")[0] for o in cars}) == len(cars)  # one object per vehicle

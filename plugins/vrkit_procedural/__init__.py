@@ -32,7 +32,7 @@ from vrkit_procedural.town import CLASS_TABLE, SceneSpec, author_scene
 __all__ = ["ProceduralWorld", "CLASS_TABLE", "SceneSpec", "scene_stage"]
 
 #: Bump when the generator changes what a town or scene looks like.
-VERSION = "procedural-2"
+VERSION = "procedural-3"
 
 _SPLITS = ("train", "val", "test")
 

@@ -463,12 +463,24 @@ def _pose_matrix(xy, heading, z=0.0) -> np.ndarray:
     return m
 
 
+def _object_prim(a, path: str, label: str, instance: int, parts, matrices, times=None, form: str | None = None) -> None:
+    """A labelled object: an xform (animated when ``times`` is given) over one mesh of all its
+    parts, coloured per face. One prim per part made writing and reading the stage most of the
+    cost of a scene (hundreds of parked cars, six parts each); the renderer merges an object's
+    meshes anyway."""
+    a.xform(path, matrices, times=times)
+    # Both forms of semantic label (UsdSemantics and the legacy attribute), as exports mix them.
+    a.label(path, label, form=form or ("labels" if instance % 2 else "legacy"), instance=instance)
+    batch = _Batch()
+    for part in parts:
+        colours = part.face_colors if part.face_colors is not None else np.broadcast_to(part.color, (len(part.faces), 3))
+        batch.add(part.vertices, part.faces, fc=colours)
+    batch.write(a, f"{path}/mesh")
+
+
 def _vehicle_prim(a, path, kind, rng, instance, matrices, times) -> tuple[str, np.ndarray]:
     cat, size, parts = shapes.vehicle(kind, rng)
-    a.xform(path, matrices, times=times)
-    a.label(path, cat, form="labels" if instance % 2 else "legacy", instance=instance)
-    for part in parts:
-        a.mesh(f"{path}/{part.name}", part.vertices, part.faces, color=part.color)
+    _object_prim(a, path, cat, instance, parts, matrices, times)
     return cat, size
 
 
@@ -550,11 +562,8 @@ def _traffic(a, spec: SceneSpec, layout: TownLayout, rig) -> dict:
                         centre = _to_world(r, [d + size[0] / 2], [side * (r.half_width - PARKING / 2 - 0.05)], 0.0)[0]
                         heading = (0.0 if r.axis == "x" else math.pi / 2) + (math.pi if side < 0 else 0.0)
                         if np.min(np.linalg.norm(ego_xy - centre[:2], axis=1)) > 2.0:
-                            path = f"/World/Vehicles/P{inst:04d}"
-                            a.xform(path, _pose_matrix(centre[:2], heading + rng.normal(0, 0.02)))
-                            a.label(path, cat, form="labels" if inst % 2 else "legacy", instance=inst)
-                            for part in parts:
-                                a.mesh(f"{path}/{part.name}", part.vertices, part.faces, color=part.color)
+                            _object_prim(a, f"/World/Vehicles/P{inst:04d}", cat, inst, parts,
+                                         _pose_matrix(centre[:2], heading + rng.normal(0, 0.02)))
                             inst += 1
                             parked += 1
                     d += size[0] + rng.uniform(1.0, 4.0)
@@ -572,11 +581,7 @@ def _traffic(a, spec: SceneSpec, layout: TownLayout, rig) -> dict:
         heading = math.atan2(*(_to_world(r, [direction], [0.0])[0][:2] - _to_world(r, [0.0], [0.0])[0][:2])[::-1])
         m = np.stack([_pose_matrix(p[:2], heading, CURB_H) for p in pts])
         cat, size, parts = shapes.pedestrian(rng)
-        path = f"/World/People/H{inst:04d}"
-        a.xform(path, m, times=times)
-        a.label(path, cat, form="labels", instance=inst)
-        for part in parts:
-            a.mesh(f"{path}/{part.name}", part.vertices, part.faces, color=part.color)
+        _object_prim(a, f"/World/People/H{inst:04d}", cat, inst, parts, m, times, form="labels")
         inst += 1
         walkers += 1
     return {"moving_vehicles": moving, "parked_vehicles": parked, "pedestrians": walkers, "ego_loop": list(ego_loop)}
