@@ -102,12 +102,13 @@ def test_stages_of_every_kind_with_readable_ids(recipe_file):
         "evaluate/extrinsic_aug/source", "evaluate/extrinsic_aug/pitch-4", "evaluate/extrinsic_aug/pitch+4",
         "evaluate/nvs_homography/pitch-4/0.5", "evaluate/nvs_homography/pitch+4/0.5",
         "evaluate/nvs_homography/pitch-4/1", "evaluate/nvs_homography/pitch+4/1",
+        "evaluate/nvs_learned_multi/source/0.5",
         "evaluate/nvs_learned_multi/pitch-4/0.5", "evaluate/nvs_learned_multi/pitch+4/0.5",
         "evaluate/oracle/pitch-4", "evaluate/oracle/pitch+4",
         "report",
     }
-    assert plan.counts() == {"prepare": 6, "fit": 1, "transform": 5, "train": 9, "evaluate": 16, "report": 1}
-    assert plan.summary() == "38 stages: 6 prepare, 1 fit, 5 transform, 9 train, 16 evaluate, 1 report"
+    assert plan.counts() == {"prepare": 6, "fit": 1, "transform": 5, "train": 9, "evaluate": 17, "report": 1}
+    assert plan.summary() == "39 stages: 6 prepare, 1 fit, 5 transform, 9 train, 17 evaluate, 1 report"
 
 
 def test_dependencies_and_topological_order(recipe_file):
@@ -130,7 +131,7 @@ def test_dependencies_and_topological_order(recipe_file):
     assert plan["train/nvs_homography/pitch-4/0.5"].deps == ("prepare/source/train", "transform/homography/pitch-4/0.5")
     assert plan["train/oracle/pitch+4"].deps == ("prepare/pitch+4/train",)
     assert plan["prepare/pitch+4/train"].inputs["split"] == "train"
-    assert len(plan["report"].deps) == 16 and all(d.startswith("evaluate/") for d in plan["report"].deps)
+    assert len(plan["report"].deps) == 17 and all(d.startswith("evaluate/") for d in plan["report"].deps)
     info = plan["evaluate/nvs_homography/pitch+4/1"].info
     assert info["experiment"] == "nvs_homography" and info["rig"] == "pitch+4" and info["fraction"] == 1.0
     assert info["deltas"]["pitch"] == pytest.approx(0.0698131700797732)
@@ -162,7 +163,7 @@ def test_other_sections_change_only_their_dependents(recipe_file):
     assert {base[i].kind for i in visibility} == {"train", "evaluate", "report"}
     synth = diff(base, plan_of(recipe_file, ["synthesizers.learned.options={iterations: 2}"]))
     assert synth == {"fit/learned", "transform/learned/multi/0.5", "train/nvs_learned_multi/0.5",
-                     "evaluate/nvs_learned_multi/pitch-4/0.5", "evaluate/nvs_learned_multi/pitch+4/0.5", "report"}
+                     "evaluate/nvs_learned_multi/source/0.5", "evaluate/nvs_learned_multi/pitch-4/0.5", "evaluate/nvs_learned_multi/pitch+4/0.5", "report"}
     seed = diff(base, plan_of(recipe_file, ["seed=4"]))
     assert not any(base[i].kind == "prepare" for i in seed) and "fit/learned" in seed
 
@@ -175,7 +176,7 @@ def test_adding_a_target_keeps_existing_keys(recipe_file):
     # the multi-rig experiment now spans three rigs, and the report lists more: everything else is unchanged
     changed = {i for i in base.ids if base[i].key != more[i].key}
     assert changed == {"transform/learned/multi/0.5", "train/nvs_learned_multi/0.5",
-                       "evaluate/nvs_learned_multi/pitch-4/0.5", "evaluate/nvs_learned_multi/pitch+4/0.5", "report"}
+                       "evaluate/nvs_learned_multi/source/0.5", "evaluate/nvs_learned_multi/pitch-4/0.5", "evaluate/nvs_learned_multi/pitch+4/0.5", "report"}
 
 
 def test_renaming_changes_ids_not_work(recipe_file):
@@ -228,9 +229,9 @@ def test_format_is_a_table_with_a_summary(recipe_file):
     assert len(lines) == len(plan) + 3
     row = next(line for line in lines if line.startswith("train/oracle/pitch-4 "))
     assert row.split() == ["train/oracle/pitch-4", "train", "prepare/pitch-4/train", plan["train/oracle/pitch-4"].key]
-    assert "16 stages (evaluate)" in text
+    assert "17 stages (evaluate)" in text
     assert lines[-1] == "plan for p: " + plan.summary()
-    assert json.loads(json.dumps(plan.to_dict()))["counts"]["evaluate"] == 16
+    assert json.loads(json.dumps(plan.to_dict()))["counts"]["evaluate"] == 17
 
 
 def test_shipped_recipes_plan(tmp_path):
@@ -238,7 +239,7 @@ def test_shipped_recipes_plan(tmp_path):
     real_options = ["model.options={}"]
     plan = plan_of(REPO / "recipes" / "pitch_sweep.yaml", real_options)
     # 9 test rigs + source and 2 oracle training rigs; source, extrinsic_aug, multi-rig nvs, 2 oracles.
-    assert plan.counts() == {"prepare": 12, "fit": 0, "transform": 1, "train": 5, "evaluate": 36, "report": 1}
+    assert plan.counts() == {"prepare": 12, "fit": 0, "transform": 1, "train": 5, "evaluate": 37, "report": 1}
     smoke = plan_of(REPO / "recipes" / "smoke.yaml")
     assert smoke.counts()["train"] == 3
     # smoke renders a smaller world, so it shares no data with the main job...

@@ -333,7 +333,8 @@ class _Builder:
                     data = self.transform(synth, exp.targets, fraction, group)
                     model = self.train(f"train/{exp.name}/{fraction:g}", exp, [source_train, data],
                                        {"mode": "nvs", "fraction": fraction}, {**info, "fraction": fraction})
-                    for label in exp.targets:
+                    # One model for every rig: the source rig too, where it must not have lost accuracy.
+                    for label in (SOURCE, *exp.targets):
                         evals.append(self.evaluate(f"evaluate/{exp.name}/{label}/{fraction:g}", model, label, exp,
                                                    fraction=fraction))
                 else:

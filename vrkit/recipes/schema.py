@@ -478,7 +478,7 @@ EXPERIMENTS = Tagged(
                     Bool(),
                     False,
                     "false: one model per target; true: transformed frames go to rigs drawn across the "
-                    "targets and one model serves them all",
+                    "targets and one model serves them all (evaluated on the source rig too)",
                 ),
             },
             help="train on source frames partly re-rendered to the target rig by a view synthesizer",
