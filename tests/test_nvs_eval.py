@@ -25,6 +25,34 @@ def test_metrics_known_answers():
     bad[..., 8:, :] = 0
     m = nvs_metrics(bad, truth, half, torch.full((1, 1, 16, 24), 5.0), torch.full((1, 1, 16, 24), 4.0))
     assert m["l1"] == 0 and m["coverage"] == 0.5 and m["depth_l1"] == pytest.approx(1.0)
+    assert math.isnan(m["focus_psnr"])
+
+
+def test_focus_psnr_scores_only_the_focus_pixels_that_are_valid():
+    truth = torch.rand(1, 3, 16, 24) * 0.8
+    focus = torch.zeros(1, 1, 16, 24, dtype=torch.bool)
+    focus[..., :4, :] = True  # the "vehicles"
+    pred = truth.clone()
+    pred[..., :4, :] += 0.1  # off by 0.1 there, exact elsewhere
+    valid = torch.ones(1, 1, 16, 24, dtype=torch.bool)
+    m = nvs_metrics(pred, truth, valid, focus=focus)
+    assert m["focus_psnr"] == pytest.approx(20.0, abs=1e-3) and m["psnr"] == pytest.approx(26.02, abs=0.01)
+    valid[..., :2, :] = False
+    pred[..., 2:4, :] = truth[..., 2:4, :]  # the valid half of the focus is exact
+    assert nvs_metrics(pred, truth, valid, focus=focus)["focus_psnr"] == pytest.approx(100.0)
+    assert math.isnan(nvs_metrics(pred, truth, valid, focus=torch.zeros_like(focus))["focus_psnr"])
+
+
+def test_vehicle_ids_follow_the_class_table():
+    from vrkit.cli.nvs_eval import vehicle_ids
+    from vrkit_procedural import CLASS_TABLE
+
+    ids = vehicle_ids(CLASS_TABLE)
+    assert [CLASS_TABLE[i - 1] for i in ids] == ["vehicle.car", "vehicle.truck", "vehicle.bus.rigid", "vehicle.construction"]
+    assert vehicle_ids(()) == ()
+    from vrkit_worldsheet.synthesizer import BUILTIN_VEHICLE_IDS
+
+    assert ids == BUILTIN_VEHICLE_IDS  # the lidar mask of near vehicles means the same classes
 
 
 def test_paper_rows_are_offered():
@@ -45,7 +73,9 @@ def test_cli_writes_table_and_grid(tmp_path, capsys):
     # A camera moved up sees the scene differently: re-rendering beats doing nothing.
     assert res["mesh"]["height=0.5"]["psnr"] > res["identity"]["height=0.5"]["psnr"]
     assert (out / "nvs_grid.png").stat().st_size > 1000 and (out / "nvs_depth.png").stat().st_size > 500
-    assert "| mesh |" in (out / "nvs_table.md").read_text()
+    table = (out / "nvs_table.md").read_text()
+    assert "| mesh |" in table and "Vehicle PSNR (dB) per target:" in table
+    assert any(not math.isnan(v["focus_psnr"]) for v in res["mesh"].values())  # the built-in world has cars in view
 
 
 def test_cli_refuses_unknown_method(tmp_path, capsys):

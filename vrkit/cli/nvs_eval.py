@@ -7,7 +7,9 @@ A renderable data set (default ``procedural``) gives training frames (for the sy
 need fitting), held-out test frames from the source rig, and the same test frames rendered from
 every target rig: the truth. Each method synthesizes each target view from the source frame;
 image L1, PSNR and SSIM are measured on the pixels it marks valid (coverage is reported beside
-them), depth L1 (metres) on valid pixels that have true depth (not sky).
+them), depth L1 (metres) on valid pixels that have true depth (not sky), and PSNR again on the
+valid pixels that show a vehicle in the true target view (when the data set has semantics):
+road and sky fill most of a driving image, but the vehicles are what a BEV model must find.
 
 Methods: ``identity`` (the source image unchanged), ``homography``, ``ws`` (Worldsheet without
 SSIM, ML, AM, LS), ``ws+ssim+ml+am``, ``ws+ssim+ml+am+ls`` (all: the paper's "Ours") and ``mesh``
@@ -33,7 +35,7 @@ from vrkit.cache import atomic_write_bytes, atomic_write_text
 from vrkit.cli.rig import parse_perturb, parse_size
 from vrkit.errors import ConfigError
 
-__all__ = ["METHODS", "PAPER_TARGETS", "nvs_metrics", "evaluate", "add_parser", "run"]
+__all__ = ["METHODS", "PAPER_TARGETS", "nvs_metrics", "evaluate", "vehicle_ids", "add_parser", "run"]
 
 #: The paper's six target rigs (degrees, metres).
 PAPER_TARGETS = "pitch=-10;pitch=-5;pitch=5;depth=1.5;height=0.2;height=0.8"
@@ -95,12 +97,17 @@ def _yaml_options(items: Sequence[str], key: str) -> dict[str, Any]:
     return out
 
 
-def nvs_metrics(pred, truth, valid, pred_depth=None, true_depth=None) -> dict[str, float]:
-    """Image L1, PSNR (dB), SSIM on ``valid`` pixels, coverage, and depth L1 (m) where both depths exist.
+def _psnr(diff) -> float:
+    return 10 * math.log10(1.0 / max(float((diff**2).mean()), 1e-10))
 
-    Shapes: ``pred, truth [N, 3, H, W]`` in [0, 1], ``valid [N, 1, H, W]`` bool, depths ``[N, 1, H, W]``
-    (0 = unknown). SSIM uses an 11x11 Gaussian window on the prediction with invalid pixels
-    replaced by the truth, so holes do not bleed into their neighbours' scores.
+
+def nvs_metrics(pred, truth, valid, pred_depth=None, true_depth=None, focus=None) -> dict[str, float]:
+    """Image L1, PSNR (dB), SSIM on ``valid`` pixels, coverage, depth L1 (m) where both depths
+    exist, and ``focus_psnr``: PSNR on the valid pixels of the bool mask ``focus`` (NaN without one).
+
+    Shapes: ``pred, truth [N, 3, H, W]`` in [0, 1], ``valid`` and ``focus [N, 1, H, W]`` bool, depths
+    ``[N, 1, H, W]`` (0 = unknown). SSIM uses an 11x11 Gaussian window on the prediction with
+    invalid pixels replaced by the truth, so holes do not bleed into their neighbours' scores.
     """
     import torch
     from kornia.metrics import ssim
@@ -110,11 +117,12 @@ def nvs_metrics(pred, truth, valid, pred_depth=None, true_depth=None) -> dict[st
     n = int(valid.sum())
     out = {"coverage": float(valid.float().mean())}
     if n == 0:
-        return {**out, "l1": math.nan, "psnr": math.nan, "ssim": math.nan, "depth_l1": math.nan}
+        return {**out, "l1": math.nan, "psnr": math.nan, "ssim": math.nan, "depth_l1": math.nan, "focus_psnr": math.nan}
     diff = (pred - truth)[m3]
-    mse = float((diff**2).mean())
     out["l1"] = float(diff.abs().mean())
-    out["psnr"] = 10 * math.log10(1.0 / max(mse, 1e-10))
+    out["psnr"] = _psnr(diff)
+    f3 = (valid & focus.bool()).expand_as(pred) if focus is not None else None
+    out["focus_psnr"] = _psnr((pred - truth)[f3]) if f3 is not None and bool(f3.any()) else math.nan
     filled = torch.where(m3, pred, truth)
     out["ssim"] = float(ssim(filled.float(), truth.float(), 11)[m3].mean())
     if pred_depth is not None and true_depth is not None:
@@ -125,13 +133,15 @@ def nvs_metrics(pred, truth, valid, pred_depth=None, true_depth=None) -> dict[st
     return out
 
 
-def evaluate(synths: Mapping[str, Any], source_frames: Sequence, targets: Mapping[str, Sequence], progress: bool = True):
+def evaluate(synths: Mapping[str, Any], source_frames: Sequence, targets: Mapping[str, Sequence], progress: bool = True,
+             focus_ids: Sequence[int] = ()):
     """``{method: {target: metrics}}`` plus each method's seconds per transformed frame.
 
     Args:
         synths: method name -> a ViewSynthesizer, or None for identity (the source image as is).
         source_frames: held-out frames from the source rig.
         targets: target name -> the same frames rendered from that target rig (the truth).
+        focus_ids: semantic ids whose pixels in the true view get their own PSNR (``focus_psnr``).
     """
     from tqdm import tqdm
 
@@ -146,11 +156,24 @@ def evaluate(synths: Mapping[str, Any], source_frames: Sequence, targets: Mappin
                 t0 = time.perf_counter()
                 out = _apply(synth, src, truth.rig)
                 seconds[m] += time.perf_counter() - t0
-                acc[m].append(nvs_metrics(out.images, truth.images, out.valid, out.depth, truth.depth))
+                acc[m].append(nvs_metrics(out.images, truth.images, out.valid, out.depth, truth.depth, focus=_focus(truth, focus_ids)))
         for m in synths:
             results[m][tname] = {k: float(np.nanmean([r[k] for r in acc[m]])) if any(not math.isnan(r[k]) for r in acc[m]) else math.nan
                                  for k in acc[m][0]}
     return results, {m: s / max(count, 1) for m, s in seconds.items()}
+
+
+def _focus(frame, ids: Sequence[int]):
+    import torch
+
+    if not ids or frame.semantics is None:
+        return None
+    return torch.isin(frame.semantics, torch.as_tensor(list(ids), device=frame.semantics.device))
+
+
+def vehicle_ids(classes: Sequence[str]) -> tuple[int, ...]:
+    """Semantic ids (``Frame.semantics``: id ``k`` is ``classes[k - 1]``) of the vehicle classes."""
+    return tuple(k + 1 for k, name in enumerate(classes) if str(name).startswith("vehicle"))
 
 
 def _apply(synth, frame, rig):
@@ -163,15 +186,15 @@ def _apply(synth, frame, rig):
 
 
 def _table(results, per_frame_s, fit_s) -> tuple[str, str]:
-    cols = ["l1", "psnr", "ssim", "depth_l1", "coverage"]
-    heads = ["Im. L1", "PSNR (dB)", "SSIM", "Depth L1 (m)", "Coverage"]
+    cols = ["l1", "psnr", "ssim", "depth_l1", "focus_psnr", "coverage"]
+    heads = ["Im. L1", "PSNR (dB)", "SSIM", "Depth L1 (m)", "Vehicle PSNR (dB)", "Coverage"]
     md = ["| Method | " + " | ".join(heads) + " | fit (s) | s / frame |", "|---" * (len(heads) + 3) + "|"]
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["method", "target"] + cols)
     for m, per_target in results.items():
         mean = {c: float(np.nanmean([v[c] for v in per_target.values()])) if any(not math.isnan(v[c]) for v in per_target.values()) else math.nan for c in cols}
-        cells = [("-" if math.isnan(mean[c]) else f"{mean[c]:.3f}" if c != "psnr" else f"{mean[c]:.2f}") for c in cols]
+        cells = [("-" if math.isnan(mean[c]) else f"{mean[c]:.3f}" if not c.endswith("psnr") else f"{mean[c]:.2f}") for c in cols]
         md.append(f"| {m} | " + " | ".join(cells) + f" | {fit_s.get(m, 0.0):.0f} | {per_frame_s[m]:.3f} |")
         for t, v in per_target.items():
             w.writerow([m, t] + [f"{v[c]:.5f}" for c in cols])
@@ -179,6 +202,10 @@ def _table(results, per_frame_s, fit_s) -> tuple[str, str]:
     md += ["", "PSNR (dB) per target:", "", "| Method | " + " | ".join(targets) + " |", "|---" * (len(targets) + 1) + "|"]
     for m, per_target in results.items():
         md.append(f"| {m} | " + " | ".join(f"{per_target[t]['psnr']:.2f}" for t in targets) + " |")
+    if any(not math.isnan(v["focus_psnr"]) for per_target in results.values() for v in per_target.values()):
+        md += ["", "Vehicle PSNR (dB) per target:", "", "| Method | " + " | ".join(targets) + " |", "|---" * (len(targets) + 1) + "|"]
+        for m, per_target in results.items():
+            md.append(f"| {m} | " + " | ".join(f"{per_target[t]['focus_psnr']:.2f}" for t in targets) + " |")
     return "\n".join(md) + "\n", buf.getvalue()
 
 
@@ -292,7 +319,7 @@ def run(args: argparse.Namespace) -> int:
             fit_s[m] = time.perf_counter() - t0
         synths[m] = synth
 
-    results, per_frame = evaluate(synths, source_frames, truth_frames)
+    results, per_frame = evaluate(synths, source_frames, truth_frames, focus_ids=vehicle_ids(getattr(data, "semantic_classes", ())))
     md, table_csv = _table(results, per_frame, fit_s)
     out = Path(args.out)
     header = (f"NVS on {args.data} {test_split} ({len(source_frames)} frames x {len(targets)} targets, {size[0]}x{size[1]}); "
