@@ -141,6 +141,17 @@ def diff(a, b) -> set[str]:
     return {i for i in a.ids if a[i].key != b[i].key}
 
 
+def test_a_data_version_bump_redoes_the_prepared_data_and_what_follows(recipe_file, monkeypatch):
+    base = plan_of(recipe_file)
+    cls = _namespace["RenderableDataset"]
+    monkeypatch.setattr(cls, "data_version", "world-2", raising=False)
+    bumped = plan_of(recipe_file)
+    # Every stage reads prepared data, directly or through what it depends on.
+    assert diff(base, bumped) == set(base.ids)
+    monkeypatch.setattr(cls, "data_version", "", raising=False)
+    assert diff(base, plan_of(recipe_file)) == set()  # no version declared: the keys of before
+
+
 def test_changing_train_changes_only_train_evaluate_and_report(recipe_file):
     base = plan_of(recipe_file)
     changed = plan_of(recipe_file, ["train.lr=0.01"])

@@ -38,6 +38,10 @@ class DatasetAdapter(ABC):
     renders_any_rig: ClassVar[bool] = False
     #: True when ``check_rig`` resolves named rigs other than the source to recorded viewpoints.
     serves_named_rigs: ClassVar[bool] = False
+    #: Bump when the same options would give other frames (a generator or reader change): the
+    #: runner's prepared-data keys hash it, so cached data of the old frames is not reused. The
+    #: installed package version, which they also hash, only moves with releases.
+    data_version: ClassVar[str] = ""
 
     @classmethod
     def example_options(cls) -> dict[str, Any]:

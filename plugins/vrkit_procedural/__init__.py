@@ -67,6 +67,7 @@ class ProceduralWorld(DatasetAdapter):
     """
 
     renders_any_rig = True
+    data_version = VERSION
 
     def __init__(
         self,

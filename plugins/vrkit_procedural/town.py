@@ -469,7 +469,8 @@ def _object_prim(a, path: str, label: str, instance: int, parts, matrices, times
     cost of a scene (hundreds of parked cars, six parts each); the renderer merges an object's
     meshes anyway."""
     a.xform(path, matrices, times=times)
-    # Both forms of semantic label (UsdSemantics and the legacy attribute), as exports mix them.
+    # Alternate the two forms of semantic label (UsdSemantics, the legacy attribute): real exports
+    # mix them, so every scene exercises both reader paths.
     a.label(path, label, form=form or ("labels" if instance % 2 else "legacy"), instance=instance)
     batch = _Batch()
     for part in parts:

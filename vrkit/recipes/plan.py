@@ -5,7 +5,7 @@ Stage kinds and what each one's key covers (besides the keys of the stages it de
 ========== ==================================================== ===============================
 kind       one per                                              inputs hashed into the key
 ========== ==================================================== ===============================
-prepare    split and rig: the source train and test sets, each  adapter (name, options, version),
+prepare    split and rig: the source train and test sets, each  adapter (name, options, versions),
            target's test set, each target's train set when an   split name, the rig's cameras, grid
            oracle trains on it (test and oracle sets from
            ``data.test`` when set, plus the training data's

@@ -29,7 +29,8 @@ class PluginRef:
     """A plugin named by a recipe: its kind, registered name, options and provenance.
 
     ``distribution`` and ``version`` come from the installed metadata and enter stage keys, so
-    upgrading a plugin reruns what it produced. ``cls`` is the loaded class (not compared).
+    upgrading a plugin reruns what it produced; so does a data set's ``data_version``, which moves
+    between releases. ``cls`` is the loaded class (not compared).
     """
 
     kind: str
@@ -40,13 +41,17 @@ class PluginRef:
     cls: type | None = field(default=None, compare=False, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        out = {
             "kind": self.kind,
             "name": self.name,
             "options": copy.deepcopy(self.options),
             "distribution": self.distribution,
             "version": self.version,
         }
+        data_version = getattr(self.cls, "data_version", "")
+        if data_version:  # only where a plugin declares one, so other plugins keep their keys
+            out["data_version"] = str(data_version)
+        return out
 
     def create(self, **extra: Any) -> Any:
         """An instance built with the recipe's options plus ``extra`` (e.g. ``grid=`` for models)."""
