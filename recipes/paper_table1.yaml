@@ -12,8 +12,9 @@
 # Worldsheet synthesizer (fitted once on the source training sequences, with lidar supervision,
 # SSIM, per-pixel minimum and automasking), one model per target, beside the homography baseline.
 #
-# CPU-sized (base.yaml plus pitch_sweep's model and steps): 21 models and one Worldsheet fit, more
-# than an hour on two free cores. Cut it down with --set, e.g. --set 'experiments[3].targets=[pitch-5]'.
+# CPU-sized (base.yaml plus pitch_sweep's model and steps): 21 models and one Worldsheet fit, about
+# 50 minutes on two free cores (results: docs/paper_reproduction.md). Cut it down with --set, e.g.
+# --set 'experiments[3].targets=[pitch-5]'.
 
 include: pitch_sweep.yaml
 name: paper_table1
