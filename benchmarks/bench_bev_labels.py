@@ -56,12 +56,13 @@ def main() -> None:
 
     t_mirror = run(lambda i: mirror_sample(stored[i]))
     t_raster = run(lambda i: dataset.transform(frames[i], np.random.default_rng(i)))
-    fast = datamodule.visibility_map
-    datamodule.visibility_map = per_box_visibility
+    # The datamodule gets labels and visibility from labels_and_visibility: swap in the old pair.
+    fast = datamodule.labels_and_visibility
+    datamodule.labels_and_visibility = lambda grid, boxes: (grid.rasterize(boxes), per_box_visibility(grid, boxes))
     try:
         t_per_box = run(lambda i: dataset.transform(frames[i], np.random.default_rng(i)))
     finally:
-        datamodule.visibility_map = fast
+        datamodule.labels_and_visibility = fast
     print(f"{len(frames)} frames of the built-in world, {boxes:.0f} boxes each, 100x100 grid, 1 thread")
     print(f"mirror (stored tensors): {1000 * t_mirror:.2f} ms/sample")
     print(f"rasterize (mirrored boxes): {1000 * t_raster:.2f} ms/sample")
