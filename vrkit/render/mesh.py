@@ -202,9 +202,14 @@ def rasterize(
     B, n_faces = screen.shape[0], faces.shape[0]
     with torch.no_grad():
         hit, gid = _nearest_faces(screen, depth, faces, size, keep)
-        offset = torch.arange(B, device=gid.device).repeat_interleave(H * W) * n_faces
-        face = torch.where(hit, gid - offset, torch.full_like(gid, -1))
+        face = _face_of_pixel(hit, gid, B, H * W, n_faces)
     return face.reshape(B, H, W)
+
+
+def _face_of_pixel(hit: torch.Tensor, gid: torch.Tensor, B: int, pixels: int, n_faces: int) -> torch.Tensor:
+    """Per-item face ids from :func:`_nearest_faces`' ``b * F + face`` (-1 where nothing was hit)."""
+    offset = torch.arange(B, device=gid.device).repeat_interleave(pixels) * n_faces
+    return torch.where(hit, gid - offset, torch.full_like(gid, -1))
 
 
 def _nearest_faces(screen, depth, faces, size, keep) -> tuple[torch.Tensor, torch.Tensor]:
@@ -392,8 +397,7 @@ def render_mesh(
         n_faces = faces.shape[0]
         # Pixels without a triangle read an all-zero plane (row B * F), which no ray meets.
         index = torch.where(hit, gid, torch.full_like(gid, B * n_faces))
-        offset = torch.arange(B, device=gid.device).repeat_interleave(H * W) * n_faces
-        face = torch.where(hit, gid - offset, torch.full_like(gid, -1)).reshape(B, H, W)
+        face = _face_of_pixel(hit, gid, B, H * W, n_faces).reshape(B, H, W)
 
     # The differentiable part, dense over the target pixels: each pixel's ray meets its triangle's
     # plane. A plane n . X = c (source frame) is n_t . X_t = c_t in the target (X_t = R X_s + t);
