@@ -163,6 +163,37 @@ class BEVModel(nn.Module, ABC):
         """Options for a small, fast instance: used by :mod:`vrkit.testing` and ``vrkit plugins --check``."""
         return {}
 
+    @classmethod
+    def required_stride(cls, options: Mapping[str, Any]) -> int:
+        """``image_stride`` of an instance built with ``options`` (recipes check image sizes with it)."""
+        return cls.image_stride
+
+    @classmethod
+    def training_preset(cls, options: Mapping[str, Any]) -> dict[str, Any]:
+        """The published optimisation of the network these options build, as recipe defaults.
+
+        Dotted recipe paths to values, e.g. ``{"train.lr": 1e-3, "train.gradient_clip_val": 5.0}``;
+        a field the recipe sets explicitly wins. Default: none.
+        """
+        return {}
+
+    @classmethod
+    def options_for_weights(cls, state: Mapping[str, Any]) -> dict[str, Any] | None:
+        """Options of this model whose parameters have the keys of ``state``, if the model can tell.
+
+        Used only to word the refusal of a checkpoint that does not fit ("the variant that would
+        fit"); the default cannot tell and returns None.
+        """
+        return None
+
+    def convert_state_dict(self, state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """A checkpoint's state dict with its keys mapped onto this model's (a key-mapping loader).
+
+        Override to read checkpoints of another code's layout (e.g. a prefix to strip); the result
+        is then loaded strictly. The default returns the keys unchanged.
+        """
+        return dict(state)
+
     def __init__(self, grid: BEVGrid) -> None:
         super().__init__()
         if not isinstance(grid, BEVGrid):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -113,20 +113,44 @@ class _DecoderBlock(nn.Module):
         return F.relu(self.body(x) + self.skip(x))
 
 
+VARIANTS = ("compact", "reference")
+_COMPACT_ONLY = ("backbone", "backbone_size", "backbone_weights", "scales", "dim", "heads", "dim_head", "upsamples")
+_REFERENCE_ONLY = ("pretrained", "center_head", "checkpointing")
+#: Keys of a CVT Lightning checkpoint that are not the network (its loss and metric modules).
+_NON_NETWORK = ("loss_func.", "metrics.")
+
+
 class CVTModel(BEVModel):
     """Cross-view attention from a coarse grid of learned BEV queries, then a convolutional decoder.
 
+    Two variants:
+
+    - ``variant="compact"`` (default): vrkit's own small CVT for CPUs, trained from scratch.
+    - ``variant="reference"``: the published ``cvt.yaml`` network of Zhou & Kraehenbuehl's code
+      (EfficientNet-B4 cut after ``reduction_4``, two scales, 128 x 25 x 25 queries, 4 x 32 heads,
+      two bottlenecks per scale, decoder [128, 128, 64], ``bev`` and ``center`` heads) with its
+      state-dict keys (``encoder.backbone.layers.0.0.weight``, ...): an official Lightning
+      ``.ckpt`` (keys under ``backbone.``) loads strictly (see :mod:`vrkit_cvt.reference`). The
+      BEV output is flipped from CVT's image layout to vrkit's ``[C, X, Y]``; the ``center``
+      channel is dropped from the output. Images are in [0, 1] and normalised inside, as CVT's.
+
     Args:
-        grid: the BEV grid (and classes) to predict; X and Y divisible by ``2 ** upsamples``.
-        backbone, backbone_size, backbone_weights: the image encoder (see :mod:`vrkit.nn`).
-        scales: the backbone strides attended to, one cross-view attention layer each
-            (CVT: 8 and 32 at 224x480; the small default uses 8 and 16).
-        dim, heads, dim_head: width of the BEV queries and of the attention (CVT: 128, 4, 32).
-        upsamples: decoder doublings from the query grid to the BEV grid (CVT: 3, 25 -> 200).
+        grid: the BEV grid (and classes) to predict; X and Y divisible by ``2 ** upsamples``
+            (reference: 8).
+        backbone, backbone_size, backbone_weights: (compact) the image encoder (see :mod:`vrkit.nn`).
+        scales: (compact) the backbone strides attended to, one cross-view attention layer each.
+        dim, heads, dim_head: (compact) widths of the BEV queries and of the attention.
+        upsamples: (compact) decoder doublings from the query grid to the BEV grid.
+        pretrained: (reference) ImageNet weights of the EfficientNet-B4 trunk: a local
+            efficientnet-pytorch weights file, or ``true`` to download them (needs internet).
+        center_head: (reference) whether the head has CVT's ``center`` channel (the published
+            vehicle model does; ``cvt.yaml`` alone does not).
+        checkpointing: (reference) recompute the trunk in the backward pass, as the official code
+            does to save GPU memory (slower; off by default).
 
     Shapes:
         ``images [B, N, 3, H, W]``, ``intrinsics [B, N, 3, 3]``, ``extrinsics [B, N, 4, 4]``
-        -> logits ``[B, C, X, Y]``. H and W are multiples of ``max(scales)``.
+        -> logits ``[B, C, X, Y]``. H and W are multiples of ``image_stride``.
     """
 
     image_stride = 16
@@ -137,22 +161,72 @@ class CVTModel(BEVModel):
 
     @classmethod
     def paper_options(cls) -> dict[str, Any]:
-        """Options close to the CVT paper's (for GPUs; 224x480 images)."""
-        return {"backbone": "efficientnet", "backbone_size": "b0", "scales": (8, 32), "dim": 128, "heads": 4, "dim_head": 32, "upsamples": 3}
+        """The published network (for GPUs; 224x480 images; official checkpoints load into it)."""
+        return {"variant": "reference"}
+
+    @classmethod
+    def required_stride(cls, options: Mapping[str, Any]) -> int:
+        if options.get("variant") == "reference":
+            return 16
+        return int(max(options.get("scales") or (8, 16)))
+
+    @classmethod
+    def training_preset(cls, options: Mapping[str, Any]) -> dict[str, Any]:
+        """The official CVT vehicle training: AdamW 4e-3 (weight decay 1e-7) on a one-cycle schedule,
+        clip 5, sigmoid focal loss (gamma 2, no alpha) on the cells of boxes at least 40% visible
+        (nuScenes visibility token >= 2)."""
+        if options.get("variant") != "reference":
+            return {}
+        return {"train.optimizer": "adamw", "train.lr": 4e-3, "train.weight_decay": 1e-7, "train.schedule": "onecycle",
+                "train.gradient_clip_val": 5.0, "train.loss": "focal", "grid.min_visibility": 0.4}
+
+    @classmethod
+    def options_for_weights(cls, state: Mapping[str, Any]) -> dict[str, Any] | None:
+        keys = {k[len("backbone."):] if k.startswith("backbone.") else k for k in state}
+        if "encoder.backbone.layers.0.0.weight" in keys or "encoder.bev_embedding.learned_features" in keys:
+            head = state.get("backbone.to_logits.3.weight", state.get("to_logits.3.weight"))
+            hint: dict[str, Any] = {"variant": "reference"}
+            if isinstance(head, torch.Tensor):
+                hint["center_head"] = bool(head.shape[0] >= 2)
+            return hint
+        if "bev_query" in keys:
+            return {"variant": "compact"}
+        return None
 
     def __init__(
         self,
         grid: BEVGrid,
-        backbone: str = "efficientnet",
-        backbone_size: str = "small",
+        variant: str = "compact",
+        backbone: str | None = None,
+        backbone_size: str | None = None,
         backbone_weights: str | None = None,
-        scales: Sequence[int] = (8, 16),
-        dim: int = 64,
-        heads: int = 4,
-        dim_head: int = 16,
-        upsamples: int = 2,
+        scales: Sequence[int] | None = None,
+        dim: int | None = None,
+        heads: int | None = None,
+        dim_head: int | None = None,
+        upsamples: int | None = None,
+        pretrained: bool | str | None = None,
+        center_head: bool | None = None,
+        checkpointing: bool | None = None,
     ):
         super().__init__(grid)
+        if variant not in VARIANTS:
+            raise ConfigError(f"unknown variant {variant!r}; expected one of {list(VARIANTS)}", key="model.options.variant")
+        given = dict(backbone=backbone, backbone_size=backbone_size, backbone_weights=backbone_weights, scales=scales, dim=dim,
+                     heads=heads, dim_head=dim_head, upsamples=upsamples, pretrained=pretrained, center_head=center_head,
+                     checkpointing=checkpointing)
+        for name in (_REFERENCE_ONLY if variant == "compact" else _COMPACT_ONLY):
+            if given[name] is not None:
+                raise ConfigError(f"option {name!r} does not apply to variant {variant!r}", key=f"model.options.{name}")
+        self.variant = variant
+        if variant == "reference":
+            self._build_reference(grid, pretrained, True if center_head is None else bool(center_head), bool(checkpointing))
+        else:
+            self._build_compact(grid, backbone or "efficientnet", backbone_size or "small", backbone_weights,
+                                (8, 16) if scales is None else scales, 64 if dim is None else dim, 4 if heads is None else heads,
+                                16 if dim_head is None else dim_head, 2 if upsamples is None else upsamples)
+
+    def _build_compact(self, grid, backbone, backbone_size, backbone_weights, scales, dim, heads, dim_head, upsamples) -> None:
         c, nx, ny = grid.shape
         f = 2**upsamples
         if nx % f or ny % f:
@@ -180,7 +254,30 @@ class CVTModel(BEVModel):
         self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
 
+    def _build_reference(self, grid, pretrained, center_head: bool, checkpointing: bool) -> None:
+        from vrkit_cvt import reference as ref
+
+        c, nx, ny = grid.shape
+        if nx % 8 or ny % 8:
+            raise ConfigError(f"the reference CVT decodes 3 doublings: the grid's {nx}x{ny} cells must be divisible by 8", key="grid")
+        self.options = dict(variant="reference", center_head=center_head, checkpointing=checkpointing)
+        self.image_stride = 16
+        self.encoder = ref.Encoder(grid, pretrained=pretrained, checkpointing=checkpointing)
+        self.decoder = ref.Decoder()
+        self.to_logits = ref.to_logits(self.decoder.out_channels, 64, c + int(center_head))
+
+    def convert_state_dict(self, state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """An official CVT Lightning checkpoint holds the network under ``backbone.``: strip it."""
+        if self.variant == "reference" and state and any(k.startswith("backbone.") for k in state) and not any(k.startswith("encoder.") for k in state):
+            return {k[len("backbone."):]: v for k, v in state.items() if not k.startswith(_NON_NETWORK)}
+        return dict(state)
+
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> torch.Tensor:
+        if self.variant == "reference":
+            from vrkit.geometry.official import cvt_bev_to_vrkit
+
+            z = self.to_logits(self.decoder(self.encoder(images, intrinsics, extrinsics)))
+            return cvt_bev_to_vrkit(z[:, : self.grid.shape[0]])
         b, n, _, H, W = images.shape
         feats = self.backbone((images.reshape(b * n, 3, H, W) - self.mean) / self.std)
         centres = extrinsics[..., :3, 3] / self.position_scale

@@ -210,13 +210,22 @@ class FrustumPooler:
             self.hits += 1
             return hit
         self.misses += 1
-        points = frustum_points(K, E, image_size, self.stride, self.depths).reshape(-1, 3)
-        point_index, cell_index = cell_assignment(points, self.grid, self.z_range)
+        point_index, cell_index = self.assign(intrinsics.detach().cpu(), extrinsics.detach().cpu(), image_size)
         value = (point_index.to(device), cell_index.to(device))
         self._cache[key] = value
         if len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
         return value
+
+    def assign(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(point_index, cell_index)`` of one sample's frustum points (CPU tensors in, CPU out).
+
+        vrkit's convention: pixel-centred feature cells, float64 geometry, floored cells. A
+        subclass replaces this to reproduce another code's geometry (see ``vrkit_lss.reference``).
+        """
+        K, E = intrinsics.to(torch.float64), extrinsics.to(torch.float64)
+        points = frustum_points(K, E, image_size, self.stride, self.depths).reshape(-1, 3)
+        return cell_assignment(points, self.grid, self.z_range)
 
     @staticmethod
     def _key(K: torch.Tensor, E: torch.Tensor, image_size: tuple[int, int], device: torch.device) -> tuple:

@@ -67,7 +67,27 @@ def load_recipe(path: str | Path, overrides: Sequence[str] = (), *, registry: An
     raw, origin = read_recipe(path, overrides)
     ctx = Context(file=str(path), origin=_origin_lookup(origin))
     cfg = RECIPE.check(raw, ctx, ())
+    _apply_training_preset(raw, cfg, registry)
     return _build(cfg, path, ctx, registry)
+
+
+def _apply_training_preset(raw: dict, cfg: dict, registry: Any) -> None:
+    """The model's published optimisation (``BEVModel.training_preset``) for every field the recipe leaves unset.
+
+    Fields are dotted paths (``train.lr``, ``grid.min_visibility``); a value the recipe or
+    ``--set`` gives wins. An unknown model is left for ``_build`` to report.
+    """
+    try:
+        cls = registry.get("bev_models", cfg["model"]["name"])
+    except Exception:
+        return
+    preset = getattr(cls, "training_preset", None)
+    if preset is None:
+        return
+    for dotted, value in preset(cfg["model"]["options"] or {}).items():
+        section, field = dotted.split(".", 1)
+        if field not in (raw.get(section) or {}):
+            cfg[section][field] = value
 
 
 def read_recipe(path: str | Path, overrides: Sequence[str] = ()) -> tuple[dict, dict[tuple, str]]:
@@ -591,7 +611,7 @@ def trainer_parameters() -> tuple[str, ...] | None:
 
 
 #: Trainer arguments the recipe sets elsewhere.
-_OWNED_BY_TRAIN = {"max_steps": "train.max_steps"}
+_OWNED_BY_TRAIN = {"max_steps": "train.max_steps", "gradient_clip_val": "train.gradient_clip_val"}
 
 
 def _check_trainer(trainer: dict, ctx: Context) -> None:
@@ -609,7 +629,8 @@ def _check_trainer(trainer: dict, ctx: Context) -> None:
 
 
 def _check_stride(model: PluginRef, train: TrainSpec, source, targets, ctx: Context, size_path: tuple) -> None:
-    stride = int(getattr(model.cls, "image_stride", 1) or 1)
+    required = getattr(model.cls, "required_stride", None)
+    stride = int((required(model.options) if required is not None else getattr(model.cls, "image_stride", 1)) or 1)
     if stride <= 1:
         return
     if train.image_size is not None:

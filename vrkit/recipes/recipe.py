@@ -154,12 +154,14 @@ class TrainSpec:
     """Training hyper-parameters (see :data:`vrkit.recipes.schema.RECIPE` for each field's meaning)."""
 
     batch_size: int = 8
+    optimizer: str = "adamw"
     lr: float = 1e-3
     weight_decay: float = 1e-7
     schedule: str = "cosine"
     loss: str = "bce"
     pos_weight: float = 2.0
     max_steps: int = 1000
+    gradient_clip_val: float | None = None
     num_workers: int = 0
     image_size: tuple[int, int] | None = None
     augment: bool = False

@@ -412,12 +412,16 @@ _pair = ListOf(Float(), length=2)
 TRAIN = Section(
     {
         "batch_size": Field(Int(min=1), 8, "frames per optimisation step"),
-        "lr": Field(Float(min=0, min_open=True), 1e-3, "peak learning rate (AdamW)"),
-        "weight_decay": Field(Float(min=0), 1e-7, "AdamW weight decay"),
+        "optimizer": Field(Str(choices=("adamw", "adam")), "adamw", "adamw (decoupled weight decay; CVT's) or adam "
+                           "(L2 weight decay; LSS's)"),
+        "lr": Field(Float(min=0, min_open=True), 1e-3, "peak learning rate"),
+        "weight_decay": Field(Float(min=0), 1e-7, "the optimiser's weight decay"),
         "schedule": Field(Str(choices=("constant", "cosine", "onecycle")), "cosine", "learning-rate schedule"),
         "loss": Field(Str(choices=("bce", "focal")), "bce", "per-cell loss on the BEV logits"),
         "pos_weight": Field(Float(min=0, min_open=True), 2.0, "weight of positive cells in the loss"),
         "max_steps": Field(Int(min=0), 1000, "optimisation steps per model (0: evaluate model.checkpoint as it is)"),
+        "gradient_clip_val": Field(Float(min=0, min_open=True), None, "clip the gradients' global norm to this "
+                                   "(LSS and CVT: 5); default: no clipping"),
         "num_workers": Field(Int(min=0), 0, "data-loader worker processes"),
         "image_size": Field(
             ListOf(Int(min=1), length=2),

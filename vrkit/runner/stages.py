@@ -338,7 +338,7 @@ def run_train(ctx: StageContext) -> dict[str, Any]:
         bounds = {}
     dataset = _datasets(ctx, spec, sets, bounds)
 
-    task = BEVTask(model, loss=spec.loss, pos_weight=spec.pos_weight, lr=spec.lr, weight_decay=spec.weight_decay,
+    task = BEVTask(model, loss=spec.loss, pos_weight=spec.pos_weight, optimizer=spec.optimizer, lr=spec.lr, weight_decay=spec.weight_decay,
                    schedule=spec.schedule, min_visibility=r.min_visibility or None, eval_names=[], val_names=[])
     generator = torch.Generator().manual_seed(r.seed)
     loader = DataLoader(dataset, batch_size=spec.batch_size, shuffle=True, num_workers=spec.num_workers,
@@ -348,6 +348,8 @@ def run_train(ctx: StageContext) -> dict[str, Any]:
                "num_sanity_val_steps": 0, "limit_val_batches": 0, "default_root_dir": str(ctx.out / "lightning")}
     options.update(r.trainer)
     options["max_steps"] = spec.max_steps
+    if spec.gradient_clip_val is not None:
+        options["gradient_clip_val"] = spec.gradient_clip_val
     trainer = L.Trainer(**options)
     start = time.perf_counter()
     trainer.fit(task, train_dataloaders=loader)

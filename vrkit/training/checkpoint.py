@@ -68,19 +68,37 @@ def load_weights(model: nn.Module, path: str | Path, *, expected: str | None = N
     state, meta = read_state_dict(path)
     if expected is not None and meta.get("name") not in (None, expected):
         raise DataError(f"{path}: weights of model {meta['name']!r}, but the recipe's model is {expected!r}")
+    convert = getattr(model, "convert_state_dict", None)
+    if convert is not None:
+        state = convert(state)
     own = model.state_dict()
     missing = [k for k in own if k not in state]
     unexpected = [k for k in state if k not in own]
     if missing or unexpected:
         parts = []
         if missing:
-            parts.append(f"{len(missing)} missing (e.g. {', '.join(missing[:3])})")
+            parts.append(f"{len(missing)} missing (first {missing[0]})")
         if unexpected:
-            parts.append(f"{len(unexpected)} unexpected (e.g. {', '.join(unexpected[:3])})")
-        raise DataError(f"{path}: parameters do not fit {type(model).__name__} with these options: {'; '.join(parts)}")
+            parts.append(f"{len(unexpected)} unexpected (first {unexpected[0]})")
+        raise DataError(f"{path}: parameters do not fit {type(model).__name__} with these options: {'; '.join(parts)}{_fit_hint(model, state)}")
     for k, v in own.items():
         if tuple(state[k].shape) != tuple(v.shape):
             raise DataError(f"{path}: parameter {k} has shape {list(state[k].shape)}, the model expects {list(v.shape)} "
-                            "(were the model options different?)")
-    model.load_state_dict(state)
+                            f"(were the model options different?){_fit_hint(model, state)}")
+    try:
+        model.load_state_dict(state)
+    except DataError as err:  # a model's own consistency check (e.g. the grid a checkpoint was trained on)
+        raise DataError(f"{path}: {err}") from None
     return model
+
+
+def _fit_hint(model: nn.Module, state: Mapping[str, Any]) -> str:
+    """``"; options that would fit: {...}"`` when the model can tell which of its variants made ``state``."""
+    guess = getattr(type(model), "options_for_weights", None)
+    options = guess(state) if guess is not None else None
+    if not options:
+        return ""
+    current = getattr(model, "options", {}) or {}
+    if all(current.get(k) == v for k, v in options.items()):
+        return ""  # the right variant, other sizes: the shapes say what differs
+    return f"; these weights fit model options {options}"

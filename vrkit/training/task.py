@@ -13,9 +13,10 @@ from vrkit.errors import ConfigError, VrkitError
 from vrkit.interfaces import BEVModel
 from vrkit.training.losses import LOSSES, bev_loss
 
-__all__ = ["BEVTask", "NonFiniteLossError", "SCHEDULES", "IGNORE_INDEX", "counted_cells"]
+__all__ = ["BEVTask", "NonFiniteLossError", "SCHEDULES", "OPTIMIZERS", "IGNORE_INDEX", "counted_cells"]
 
 SCHEDULES = ("cosine", "onecycle", "constant")
+OPTIMIZERS = ("adamw", "adam")
 #: Target value of cells left out of the IoU (barely visible objects under the visibility filter).
 IGNORE_INDEX = -1
 
@@ -39,7 +40,8 @@ class BEVTask(L.LightningModule):
     Args:
         model: any :class:`BEVModel`.
         loss: ``"bce"`` (with ``pos_weight``; LSS) or ``"focal"`` (``focal_gamma``, ``focal_alpha``; CVT).
-        lr, weight_decay: AdamW's (LSS: 1e-3 and 1e-7; CVT: 4e-3 with one-cycle).
+        optimizer: ``"adamw"`` (decoupled weight decay; CVT's) or ``"adam"`` (L2 weight decay; LSS's).
+        lr, weight_decay: the optimiser's (LSS: Adam 1e-3 and 1e-7; CVT: AdamW 4e-3 with one-cycle).
         schedule: ``"cosine"`` (to 0 over the run), ``"onecycle"`` (CVT's: warm-up 30%, div 10)
             or ``"constant"``; stepped every batch over ``trainer.estimated_stepping_batches``.
         min_visibility: CVT's visibility filter: cells of boxes less visible than this are left
@@ -49,7 +51,7 @@ class BEVTask(L.LightningModule):
 
     Logged: ``train/loss``; ``val/loss`` and ``val/iou/<name>``; ``test/iou/<name>`` (and, with
     several classes, ``test/iou/<name>/<class>``). IoU is dataset-level (torchmetrics
-    ``BinaryJaccardIndex`` accumulating a confusion matrix, logits > 0), one metric per set.
+    ``BinaryJaccardIndex`` accumulating a confusion matrix of the decisions logit > 0), one metric per set.
 
     Checkpoints hold only tensors and plain values (``torch.load(weights_only=True)`` works) and
     a ``"vrkit_model"`` entry naming the model class, its grid and options, so a runner can
@@ -64,6 +66,7 @@ class BEVTask(L.LightningModule):
         pos_weight: float = 2.13,
         focal_gamma: float = 2.0,
         focal_alpha: float | None = None,
+        optimizer: str = "adamw",
         lr: float = 1e-3,
         weight_decay: float = 1e-7,
         schedule: str = "cosine",
@@ -78,6 +81,8 @@ class BEVTask(L.LightningModule):
             raise ConfigError(f"unknown loss {loss!r}; expected one of {list(LOSSES)}", key="task.loss")
         if schedule not in SCHEDULES:
             raise ConfigError(f"unknown schedule {schedule!r}; expected one of {list(SCHEDULES)}", key="task.schedule")
+        if optimizer not in OPTIMIZERS:
+            raise ConfigError(f"unknown optimizer {optimizer!r}; expected one of {list(OPTIMIZERS)}", key="task.optimizer")
         if not lr > 0:
             raise ConfigError(f"lr must be positive, got {lr}", key="task.lr")
         self.save_hyperparameters(ignore=["model"])
@@ -154,9 +159,12 @@ class BEVTask(L.LightningModule):
         t = target.long()
         if mask is not None:
             t = torch.where(mask, t, torch.full_like(t, IGNORE_INDEX))
-        metrics[0].update(logits, t)
+        # Hard decisions, not logits: BinaryJaccardIndex applies a sigmoid only when some value lies
+        # outside [0, 1], so a batch of logits all in [0, 1] would be thresholded at 0.5, not at 0.
+        pred = (logits > 0).long()
+        metrics[0].update(pred, t)
         for c, m in enumerate(metrics[1:]):
-            m.update(logits[:, c], t[:, c])
+            m.update(pred[:, c], t[:, c])
 
     def _log_iou(self, prefix: str, name: str, metrics: nn.ModuleList, batch_size: int) -> None:
         kw = dict(on_step=False, on_epoch=True, add_dataloader_idx=False, batch_size=batch_size)
@@ -185,7 +193,9 @@ class BEVTask(L.LightningModule):
 
     def configure_optimizers(self):
         h = self.hparams
-        opt = torch.optim.AdamW(self.parameters(), lr=h.lr, weight_decay=h.weight_decay)
+        # hparams of checkpoints written before the optimizer option existed hold no "optimizer".
+        optimizer = torch.optim.Adam if h.get("optimizer", "adamw") == "adam" else torch.optim.AdamW
+        opt = optimizer(self.parameters(), lr=h.lr, weight_decay=h.weight_decay)
         if h.schedule == "constant":
             return opt
         total = max(int(self.trainer.estimated_stepping_batches), 1)
