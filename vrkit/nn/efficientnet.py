@@ -8,7 +8,7 @@ it is part of the numerics too: vrkit uses the library itself rather than a look
 what lets an official checkpoint give the official outputs.
 
 No ImageNet weights can be downloaded on vrkit's own machines. ``pretrained`` is therefore either
-``None``/``False`` (random initialisation), a path to a local efficientnet-pytorch weights file
+``None``/``False`` (random initialisation, see :func:`efficientnet`), a path to a local efficientnet-pytorch weights file
 (the state dict of the whole network, as the library's releases are), or ``True``: the library's
 usual download, for machines that have internet.
 """
@@ -39,7 +39,8 @@ def efficientnet(name: str, pretrained: bool | str | os.PathLike | None = None, 
 
     Args:
         name: the library's model name.
-        pretrained: ``None``/``False``: random weights; ``True``: download the library's ImageNet
+        pretrained: ``None``/``False``: random weights (the EfficientNet paper's He-normal
+            initialisation and batch-norm statistics of a seeded noise batch); ``True``: download the library's ImageNet
             weights (needs internet); a path: a local weights file, a state dict of the whole
             network, read with ``torch.load(weights_only=True)`` and loaded strictly.
         key: the recipe field named in errors.
@@ -52,6 +53,8 @@ def efficientnet(name: str, pretrained: bool | str | os.PathLike | None = None, 
         return EfficientNet.from_pretrained(name)
     net = EfficientNet.from_name(name)
     if pretrained in (None, False):
+        _init_like_tensorflow_(net)
+        _calibrate_batch_norms_(net)
         return net
     if not isinstance(pretrained, (str, os.PathLike)):
         raise ConfigError(f"expected true, false or the path of an efficientnet-pytorch weights file, got {pretrained!r}", key=key)
@@ -76,6 +79,45 @@ def efficientnet(name: str, pretrained: bool | str | os.PathLike | None = None, 
             raise DataError(f"{path}: {k} has shape {list(state[k].shape)}, {name} expects {list(v.shape)}")
     net.load_state_dict(state)
     return net
+
+
+def _init_like_tensorflow_(net: nn.Module) -> None:
+    """The EfficientNet paper's initialisation (its TensorFlow code): He-normal convolutions (fan-out).
+
+    The library leaves PyTorch's default, which shrinks the signal by about 3x per layer; after
+    the trunk's 50-odd layers an untrained network in eval mode barely sees its input. The
+    official codes always start from ImageNet weights, so this only matters without them.
+    """
+    for m in net.modules():
+        if isinstance(m, nn.Conv2d):
+            # TF's fan-out of a depthwise kernel is k * k (one output per group), not C * k * k.
+            fan_out = m.kernel_size[0] * m.kernel_size[1] * m.out_channels // m.groups
+            nn.init.normal_(m.weight, 0.0, (2.0 / fan_out) ** 0.5)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+
+@torch.no_grad()
+def _calibrate_batch_norms_(net: nn.Module, seed: int = 0) -> None:
+    """Running statistics of a seeded noise batch in every batch norm of an untrained trunk.
+
+    With the default statistics (mean 0, variance 1) an untrained trunk in eval mode shrinks its
+    signal about 4x per stage, and after five stages the output no longer depends on the image.
+    One forward pass of unit-variance noise (ImageNet-normalised images have unit variance) gives
+    each layer statistics of the scale it will see; training replaces them within a few steps.
+    """
+    norms = [m for m in net.modules() if isinstance(m, nn.BatchNorm2d)]
+    momenta = [m.momentum for m in norms]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # a plain average: this one batch
+    was_training = net.training
+    net.train()
+    noise = torch.randn(2, 3, 64, 64, generator=torch.Generator().manual_seed(seed))
+    net.extract_features(noise)
+    net.train(was_training)
+    for m, momentum in zip(norms, momenta):
+        m.momentum = momentum
 
 
 def efficientnet_stem(net: nn.Module, x: torch.Tensor) -> torch.Tensor:
