@@ -167,3 +167,21 @@ def test_each_test_run_takes_its_sets_from_its_datamodule(world):
     second = BEVDataModule(GRID, test={"y": world.frames("test"), "z": world.frames("val")}, batch_size=2)
     assert [set(r) for r in _trainer().test(task, first, verbose=False)] == [{"test/iou/x"}]
     assert [set(r) for r in _trainer().test(task, second, verbose=False)] == [{"test/iou/y"}, {"test/iou/z"}]
+
+
+@pytest.mark.parametrize("logit, expected", [(0.3, 1.0), (-0.3, 0.0), (2.0, 1.0)])
+def test_iou_thresholds_logits_at_zero_even_when_all_lie_in_0_1(logit, expected):
+    """A batch of logits all in [0, 1] must not be read as probabilities (BinaryJaccardIndex's rule)."""
+    task = BEVTask(ConstantModel(GRID, value=logit), eval_names=["test"])
+    target = torch.ones(2, *GRID.shape)
+    task._update_iou(task.test_iou[0], torch.full_like(target, logit), target, None)
+    assert task.test_iou[0][0].compute().item() == pytest.approx(expected)
+
+
+def test_adam_is_the_l2_weight_decay_optimiser():
+    adam = BEVTask(ConstantModel(GRID), optimizer="adam", weight_decay=0.1, schedule="constant")
+    adamw = BEVTask(ConstantModel(GRID), weight_decay=0.1, schedule="constant")
+    assert type(adam.configure_optimizers()) is torch.optim.Adam
+    assert type(adamw.configure_optimizers()) is torch.optim.AdamW
+    with pytest.raises(ConfigError, match="unknown optimizer 'sgd'"):
+        BEVTask(ConstantModel(GRID), optimizer="sgd")

@@ -294,6 +294,8 @@ ERRORS = [
     ("grid: {resolution: 0.3}", (), "r.yaml", "grid.x", "whole number"),
     ("trainer: {devics: 2}", (), "r.yaml", "trainer.devics", "did you mean 'devices'?"),
     ("trainer: {max_steps: 2}", (), "r.yaml", "trainer.max_steps", "set train.max_steps instead"),
+    ("trainer: {gradient_clip_val: 5}", (), "r.yaml", "trainer.gradient_clip_val", "set train.gradient_clip_val instead"),
+    ("train: {optimizer: sgd}", (), "r.yaml", "train.optimizer", "adamw"),
     ("", ("experiments[1].kind=nvs", "experiments[1].fractions=[1.5]"), "--set", "experiments[1].fractions[0]",
      "expected a number in (0, 1], got 1.5"),
     ("", ("experiments[1].kind=nvs",), "r.yaml", "experiments[1].synthesizer",

@@ -354,3 +354,87 @@ def test_zero_initialised_residual_branches_learn_after_one_step():
         opt.step()
     silent = [n for n, p in model.named_parameters() if n.startswith("bevencode.layer") and (p.grad is None or not p.grad.abs().sum() > 0)]
     assert not silent
+
+
+# -- recipes: presets, evaluate-then-fine-tune ---------------------------------------------------------
+
+RECIPE = """
+name: official
+seed: 1
+data: {adapter: boring, options: {num_frames: 4}, test_split: val}
+rigs:
+  source: {preset: nuscenes_front, resize: [64, 32]}
+  sweeps: [{pitch: [-4]}]
+grid: {x: [0, 16], y: [-8, 8], resolution: 1.0}
+model: {name: lss, options: {variant: reference}}
+synthesizers: {boring: {name: boring}}
+experiments:
+  - {kind: source, train: {max_steps: 0}}
+  - {kind: nvs, synthesizer: boring, fractions: [0.5]}
+train: {max_steps: 2, batch_size: 2}
+trainer: {enable_progress_bar: false, accelerator: cpu}
+outputs: {examples: 0, plots: false, html: false}
+"""
+
+
+def _registry():
+    from test_runner import make_registry
+
+    reg = make_registry()
+    reg.register("bev_models", "lss", LSSModel)
+    reg.register("bev_models", "cvt", CVTModel)
+    return reg
+
+
+@pytest.fixture
+def official_recipe(tmp_path):
+    torch.manual_seed(5)
+    model = LSSModel(grid=BEVGrid(x=(0.0, 16.0), y=(-8.0, 8.0), resolution=1.0), variant="reference")
+    torch.save(model.state_dict(), tmp_path / "model525000.pt")  # the official format: a plain state dict
+    path = tmp_path / "official.yaml"
+    path.write_text(RECIPE)
+    return path, tmp_path / "model525000.pt"
+
+
+def test_the_reference_variant_brings_its_published_optimisation(official_recipe):
+    from vrkit.recipes import load_recipe
+
+    path, ckpt = official_recipe
+    given = f"model.checkpoint={ckpt}"
+    recipe = load_recipe(path, [given], registry=_registry())
+    t = recipe.train
+    assert (t.optimizer, t.lr, t.weight_decay, t.gradient_clip_val, t.pos_weight, t.loss, t.schedule) == ("adam", 1e-3, 1e-7, 5.0, 2.13, "bce", "constant")
+    assert load_recipe(path, [given, "train.lr=2e-4"], registry=_registry()).train.lr == 2e-4  # what the recipe says wins
+    cvt = load_recipe(path, [given, "model.name=cvt"], registry=_registry())
+    assert (cvt.train.optimizer, cvt.train.lr, cvt.train.schedule, cvt.train.loss, cvt.min_visibility) == ("adamw", 4e-3, "onecycle", "focal", 0.4)
+    compact = load_recipe(path, [given, "model.options={}"], registry=_registry())
+    assert (compact.train.optimizer, compact.train.gradient_clip_val) == ("adamw", None)
+    with pytest.raises(ConfigError, match=r"model 'lss' needs width and height divisible by 32, got 48x32"):
+        load_recipe(path, [given, "train.image_size=[48, 32]"], registry=_registry())
+
+
+def test_an_official_checkpoint_is_evaluated_then_fine_tuned_in_one_recipe(official_recipe, tmp_path):
+    from vrkit.recipes import build_plan, load_recipe
+    from vrkit.runner import execute
+    from vrkit.runner.stages import MODEL_FILE
+
+    path, ckpt = official_recipe
+    evaluate = load_recipe(path, [f"model.checkpoint={ckpt}", "train.max_steps=0"], registry=_registry())
+    assert evaluate.skipped == ("nvs_boring",)
+    execute(build_plan(evaluate), evaluate, tmp_path / "eval", quiet=True)
+    report = (tmp_path / "eval" / "report.md").read_text()
+    import hashlib
+
+    assert f"Model: `lss`, variant `reference`; from checkpoint `model525000.pt` (SHA-256 {hashlib.sha256(ckpt.read_bytes()).hexdigest()[:16]}" in report
+    tune = load_recipe(path, [f"model.checkpoint={ckpt}"], registry=_registry())
+    plan = build_plan(tune)
+    execute(plan, tune, tmp_path / "tune", quiet=True)
+    from vrkit.runner import stage_folders
+
+    folders = stage_folders(plan, tmp_path / "tune")
+    tuned = [s for s in plan.stages if s.kind == "train" and s.id != "train/source"]
+    assert tuned
+    weights = torch.load(folders[tuned[0].id] / MODEL_FILE, weights_only=True)["state_dict"]
+    start = torch.load(ckpt, weights_only=True)
+    assert not torch.equal(weights["bevencode.up2.4.weight"], start["bevencode.up2.4.weight"])  # it trained from the checkpoint
+    assert torch.equal(weights["dx"], start["dx"])

@@ -61,6 +61,9 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         overrides.append(f"outputs.dir={json.dumps(args.out)}")  # a JSON string is a YAML scalar: no surprises
     recipe = load_recipe(args.recipe, overrides)
+    if recipe.skipped:
+        print(f"vrkit: evaluation only (train.max_steps: 0 with model.checkpoint): skipping {', '.join(recipe.skipped)}, "
+              "which must train", file=sys.stderr)
     plan = build_plan(recipe)
     if args.only:
         plan = plan.select(args.only, with_deps=args.with_deps)

@@ -338,6 +338,7 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
         if exp.train != train:
             _check_stride(model, exp.train, source, targets, ctx, ("experiments", i, "train", "image_size"))
     checkpoint = _checkpoint(cfg["model"]["checkpoint"], ctx)
+    experiments, skipped = _evaluation_only(cfg, experiments, checkpoint, ctx)
     _check_steps(cfg, experiments, checkpoint, ctx)
     _check_trainer(cfg["trainer"], ctx)
     outputs = OutputsSpec(dir=Path(cfg["outputs"]["dir"]), **{k: v for k, v in cfg["outputs"].items() if k != "dir"})
@@ -356,6 +357,7 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
         outputs=outputs,
         checkpoint=checkpoint,
         min_visibility=float(cfg["grid"]["min_visibility"]),
+        skipped=skipped,
         path=path,
         config=cfg,
     )
@@ -377,12 +379,33 @@ def _checkpoint(value: str | None, ctx: Context) -> Checkpoint | None:
     return Checkpoint(path, digest.hexdigest())
 
 
+def _evaluation_only(cfg: dict, experiments: list, checkpoint: Checkpoint | None, ctx: Context) -> tuple[list, tuple[str, ...]]:
+    """With a checkpoint and ``train.max_steps: 0``, the recipe evaluates the checkpoint only.
+
+    Experiments that must train (``extrinsic_aug``, ``nvs``, ``oracle``) and give no steps of their
+    own are left out (``Recipe.skipped`` names them; ``vrkit run`` says so), so one recipe both
+    evaluates (``--set train.max_steps=0``) and fine-tunes (with steps) a model.
+    """
+    if checkpoint is None or cfg["train"]["max_steps"] != 0:
+        return experiments, ()
+    keep, skipped = [], []
+    for i, exp in enumerate(experiments):
+        own = cfg["experiments"][i]["train"].get("max_steps") is not None
+        (keep if own or exp.kind in ("source", "source_star") else skipped).append(exp)
+    if not keep:
+        raise ctx.error(("train", "max_steps"), "0 steps evaluates model.checkpoint, but every experiment must train; "
+                        "add a source experiment or give steps")
+    return keep, tuple(e.name for e in skipped)
+
+
 def _check_steps(cfg: dict, experiments: Sequence[Experiment], checkpoint: Checkpoint | None, ctx: Context) -> None:
     """``max_steps: 0`` evaluates a checkpoint as it is: only meaningful with one, and only for models
     that need no training of their own (source, source_star)."""
-    for i, exp in enumerate(experiments):
+    position = {e["name"]: i for i, e in enumerate(cfg["experiments"])}
+    for exp in experiments:
         if exp.train.max_steps > 0:
             continue
+        i = position[exp.name]
         own = cfg["experiments"][i]["train"].get("max_steps") is not None
         where = ("experiments", i, "train", "max_steps") if own else ("train", "max_steps")
         if checkpoint is None:

@@ -208,6 +208,8 @@ class Recipe:
     outputs: OutputsSpec
     checkpoint: Checkpoint | None = None
     min_visibility: float = 0.0
+    #: Experiments left out because the recipe evaluates its checkpoint only (``train.max_steps: 0``).
+    skipped: tuple[str, ...] = ()
     path: Path | None = None
     config: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 

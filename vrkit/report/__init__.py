@@ -182,6 +182,7 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
         "units": {"yaw": "deg", "pitch": "deg", "roll": "deg", "height": "m", "depth": "m", "lateral": "m"},
         "domain": domain_gap(recipe, rows),
         "min_visibility": recipe.min_visibility,
+        "model": model_summary(recipe),
     }
     _write(out / "results.csv", rows_to_csv(rows))
     _write(out / "results.json", rows_to_json(rows, meta))
@@ -254,6 +255,27 @@ def _domain_lines(meta: dict) -> list[str]:
     return [*lines, ""]
 
 
+def model_summary(recipe: Recipe) -> dict[str, Any]:
+    """The model the report is about: plugin name, its options (the variant among them) and the checkpoint it started from."""
+    ckpt = recipe.checkpoint
+    return {"name": recipe.model.name, "options": dict(recipe.model.options),
+            "checkpoint": None if ckpt is None else {"path": str(ckpt.path), "sha256": ckpt.sha256}}
+
+
+def _model_line(meta: dict) -> str:
+    m = meta["model"]
+    options = m["options"]
+    variant = options.get("variant", "compact" if m["name"] in ("lss", "cvt") else None)
+    text = f"Model: `{m['name']}`" + (f", variant `{variant}`" if variant else "")
+    others = {k: v for k, v in options.items() if k != "variant"}
+    if others:
+        text += ", options " + ", ".join(f"{k}={v}" for k, v in sorted(others.items()))
+    ckpt = m["checkpoint"]
+    if ckpt is None:
+        return text + "; trained from scratch."
+    return text + f"; from checkpoint `{Path(ckpt['path']).name}` (SHA-256 {ckpt['sha256'][:16]}...)."
+
+
 def _train_lines(meta: dict) -> list[str]:
     lines = []
     for sid, t in meta["train"].items():
@@ -266,7 +288,7 @@ def _markdown(recipe, rows, table, meta, plots, examples, nvs) -> str:
     lines = [f"# vrkit report: {recipe.name}", "", f"Written {meta['written']}. Classes: {', '.join(meta['classes'])}.",
              "Dataset-level IoU (logits > 0) on the test split, per rig. In parentheses: the share of the "
              "source-to-oracle gap the method recovers on that rig, (IoU - IoU_source) / (IoU_oracle - IoU_source)."
-             + _visibility_note(recipe), "", table, ""]
+             + _visibility_note(recipe), "", _model_line(meta), "", table, ""]
     if meta["missing"]:
         lines += [f"Not run yet: {', '.join(meta['missing'])}", ""]
     lines += _domain_lines(meta)
@@ -304,6 +326,7 @@ def _html(recipe, table, rows, meta, plots, examples, nvs) -> str:
         f"<h1>vrkit report: {html.escape(recipe.name)}</h1>",
         f"<p>Written {html.escape(meta['written'])}. Dataset-level IoU (logits &gt; 0) per rig; in parentheses the "
         f"share of the source-to-oracle gap recovered.{html.escape(_visibility_note(recipe))}</p>",
+        f"<p>{html.escape(_model_line(meta)).replace('`', '')}</p>",
         _md_table_to_html(table),
     ]
     if meta["missing"]:

@@ -1,0 +1,81 @@
+# Evaluate an LSS model trained with the official code on new rigs, then fine-tune it on re-rendered
+# nuScenes data. GPU-scale: the published network at its published input size, six cameras.
+#
+#   evaluate only (the checkpoint as it is, on the source rig and every target):
+#     vrkit run recipes/paper/official_checkpoint.yaml --set data.options.root=/data/nuscenes \
+#         --set model.checkpoint=model525000.pt --set train.max_steps=0
+#   evaluate, and fine-tune one model per target on half the frames re-rendered into it:
+#     vrkit run recipes/paper/official_checkpoint.yaml --set data.options.root=/data/nuscenes \
+#         --set model.checkpoint=model525000.pt
+#
+# model525000.pt is the plain state dict nv-tlabs/lift-splat-shoot saves (and releases); it loads
+# strictly into `lss` with `variant: reference`, the published network. For a CVT checkpoint (a
+# Lightning .ckpt of bradyz/cross_view_transformers) use
+#     --set model.name=cvt --set model.checkpoint=cvt_nuscenes_vehicles_50k.ckpt \
+#     --set 'train.image_size=[480, 224]' --set data.options.image_size=[480,224] --set data.options.bev=cvt
+# The variant's training preset supplies the published optimisation for every train field this file
+# leaves unset (LSS: Adam 1e-3, weight decay 1e-7, gradient clip 5, pos_weight 2.13; CVT: AdamW 4e-3
+# one-cycle, clip 5, focal loss, visibility >= 40%); `vrkit run ... --plan` shows the result.
+#
+# Images are resized to 352x128 whole (vrkit's nuScenes reader does not crop); the official
+# loader resizes to 352x198 and crops 128 rows, so the checkpoint sees a squashed image here and
+# scores below its published 33 IoU even on the source rig. The report's "Domain gap" line gives
+# that source-rig IoU on nuScenes itself beside the built-in world's.
+
+name: official_checkpoint
+seed: 0
+
+data:
+  adapter: nuscenes
+  options:
+    root: null                   # required: --set data.options.root=PATH
+    version: v1.0-trainval
+    bev: lss                     # LSS's vehicle definition (every vehicle.*)
+    lidar: false
+    image_size: [352, 128]       # LSS's final_dim
+  train_split: train
+  test_split: val
+  test:                          # evaluation data: the built-in world renders every target rig
+    adapter: procedural
+    options:
+      seed: 0
+      scenes: {train: 8, test: 10}
+      frames_per_scene: 100
+      lidar: false
+    split: test
+    train_split: train
+
+rigs:
+  source: {preset: nuscenes_6cam, resize: [352, 128]}
+  sweeps:
+    - {pitch: [-10, -5, 5, 10]}
+    - {height: [0.2, 0.4, 0.8]}
+
+grid: {}                         # the papers' grid: 100 m x 100 m around the ego vehicle, 0.5 m cells
+
+model:
+  name: lss
+  options: {variant: reference}
+  checkpoint: null               # required: --set model.checkpoint=PATH (a model525000.pt, or a CVT .ckpt)
+
+train:
+  batch_size: 4                  # per device, as the official code
+  max_steps: 5000                # fine-tuning steps; 0 evaluates the checkpoint only
+  num_workers: 8
+
+synthesizers:
+  homography: {name: homography, options: {}}
+
+experiments:
+  - {kind: source, train: {max_steps: 0}}   # the checkpoint as it is, on every rig
+  - {kind: nvs, synthesizer: homography, fractions: [0.5]}
+
+trainer:
+  accelerator: gpu
+  devices: 1
+  precision: 32-true
+
+outputs:
+  plots: true
+  html: true
+  examples: 4
