@@ -270,8 +270,13 @@ def test_checkpoint_errors_are_one_line(recipe_file, tmp_path):
     with pytest.raises(ConfigError, match=r"train\.max_steps: 0 steps trains nothing"):
         load(recipe_file, ["train.max_steps=0"])
     ckpt, _ = _trained(recipe_file, tmp_path)
-    with pytest.raises(ConfigError, match="must train to differ"):
+    with pytest.raises(ConfigError, match="0 steps evaluates model.checkpoint, but every experiment must train"):
         load(recipe_file, [f"model.checkpoint={ckpt}", "train.max_steps=0", "experiments=[{kind: extrinsic_aug}]"])
+    with pytest.raises(ConfigError, match=r"experiments\[1\]\.train\.max_steps: .*must train to differ"):
+        load(recipe_file, [f"model.checkpoint={ckpt}", "experiments=[{kind: source}, {kind: extrinsic_aug, train: {max_steps: 0}}]"])
+    # Evaluation only: the experiments that must train and give no steps of their own are left out.
+    recipe, plan = load(recipe_file, [f"model.checkpoint={ckpt}", "train.max_steps=0", "experiments=[{kind: source}, {kind: extrinsic_aug}]"])
+    assert recipe.skipped == ("extrinsic_aug",) and [e.kind for e in recipe.experiments] == ["source"]
     # Weights of a model built with other options: refused when the stage runs, naming the file.
     recipe, plan = load(recipe_file, [f"model.checkpoint={ckpt}", "train.max_steps=0", "model.options={channels: 8}"])
     with pytest.raises(DataError) as err:

@@ -145,8 +145,9 @@ class CVTModel(BEVModel):
             efficientnet-pytorch weights file, or ``true`` to download them (needs internet).
         center_head: (reference) whether the head has CVT's ``center`` channel (the published
             vehicle model does; ``cvt.yaml`` alone does not).
-        checkpointing: (reference) recompute the trunk in the backward pass, as the official code
-            does to save GPU memory (slower; off by default).
+        checkpointing: (reference) recompute the trunk's activations in the backward pass instead
+            of keeping them, as the official code does (default; at 224 x 480, batch 4 x 6 cameras
+            a train step needs 4.7 GB instead of 9.8 GB, for about 10% more time).
 
     Shapes:
         ``images [B, N, 3, H, W]``, ``intrinsics [B, N, 3, 3]``, ``extrinsics [B, N, 4, 4]``
@@ -220,7 +221,8 @@ class CVTModel(BEVModel):
                 raise ConfigError(f"option {name!r} does not apply to variant {variant!r}", key=f"model.options.{name}")
         self.variant = variant
         if variant == "reference":
-            self._build_reference(grid, pretrained, True if center_head is None else bool(center_head), bool(checkpointing))
+            self._build_reference(grid, pretrained, True if center_head is None else bool(center_head),
+                                  True if checkpointing is None else bool(checkpointing))
         else:
             self._build_compact(grid, backbone or "efficientnet", backbone_size or "small", backbone_weights,
                                 (8, 16) if scales is None else scales, 64 if dim is None else dim, 4 if heads is None else heads,

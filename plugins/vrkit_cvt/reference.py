@@ -30,7 +30,7 @@ from torch import nn
 
 from vrkit.data.bev import BEVGrid
 from vrkit.geometry.official import cvt_view_matrix
-from vrkit.nn.efficientnet import drop_connect_rate, efficientnet
+from vrkit.nn.efficientnet import channels_last, drop_connect_rate, efficientnet
 from vrkit.nn.resnet import ResNetBottleneck
 
 __all__ = ["TruncatedEfficientNet", "BEVEmbedding", "CrossAttention", "CrossViewAttention", "Encoder", "Decoder", "to_logits", "feature_grid"]
@@ -67,6 +67,7 @@ class TruncatedEfficientNet(nn.Module):
         self.checkpointing = checkpointing
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        x = channels_last(x)
         out = []
         for layer in self.layers:
             if self.checkpointing and self.training and torch.is_grad_enabled():
@@ -133,16 +134,67 @@ class CrossAttention(nn.Module):
         return z.transpose(1, 2).reshape(b, d, H, W)
 
 
-def joint_camera_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+def joint_camera_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, block_bytes: int = 1 << 23) -> torch.Tensor:
     """Softmax attention whose query differs per camera, normalised over cameras x keys jointly.
 
     ``q [B, m, N, Q, dh]`` (already scaled), ``k, v [B, m, N, K, dh]`` -> ``[B, m, Q, dh]``:
     ``out[q] = sum_{n,k} softmax_{n,k}(q_n . k_{n,k}) v_{n,k}``.
+
+    The logits of all queries at once are ``B x m x N x Q x K`` floats (1.6 GB at CVT's 224 x 480,
+    batch 4, six cameras), and a plain softmax writes and re-reads several tensors of that size,
+    at memory speed, and keeps them for the backward pass. This works through one (sample, head)
+    and a few queries at a time, a block of about ``block_bytes`` of logits that stays in the
+    cache, and keeps only each query's log-sum-exp; the backward pass recomputes a block's
+    logits (as flash attention does). Equal to the plain computation up to float rounding.
     """
-    logits = q @ k.transpose(-1, -2)  # [B, m, N, Q, K]
-    logits = logits.permute(0, 1, 3, 2, 4).flatten(-2)  # [B, m, Q, N*K]
-    att = logits.softmax(-1)
-    return att @ v.flatten(2, 3)
+    return _JointCameraAttention.apply(q, k, v, block_bytes)
+
+
+def _rows_per_block(q: torch.Tensor, k: torch.Tensor, block_bytes: int) -> int:
+    n, K = k.shape[2], k.shape[3]
+    return max(1, min(q.shape[3], block_bytes // max(1, n * K * q.element_size())))
+
+
+class _JointCameraAttention(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, block_bytes: int) -> torch.Tensor:
+        B, m, n, Q, _ = q.shape
+        rows = _rows_per_block(q, k, block_bytes)
+        qf, kf, vf = q.reshape(B * m, n, Q, -1), k.reshape(B * m, n, k.shape[3], -1), v.reshape(B * m, n, v.shape[3], -1)
+        out = q.new_empty(B * m, Q, v.shape[-1])
+        lse = q.new_empty(B * m, Q)
+        for i in range(B * m):
+            kt, vi = kf[i].transpose(-1, -2), vf[i]
+            for a in range(0, Q, rows):
+                s = torch.matmul(qf[i, :, a : a + rows], kt)  # [N, rows, K]
+                top = s.amax(dim=(0, 2))  # [rows]
+                p = s.sub_(top[None, :, None]).exp_()
+                total = p.sum(dim=(0, 2))
+                out[i, a : a + rows] = torch.matmul(p, vi).sum(0).div_(total[:, None])
+                lse[i, a : a + rows] = top + total.log()
+        ctx.save_for_backward(q, k, v, out, lse)
+        ctx.rows = rows
+        return out.reshape(B, m, Q, -1)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        q, k, v, out, lse = ctx.saved_tensors
+        B, m, n, Q, _ = q.shape
+        rows = ctx.rows
+        qf, kf, vf = q.reshape(B * m, n, Q, -1), k.reshape(B * m, n, k.shape[3], -1), v.reshape(B * m, n, v.shape[3], -1)
+        g = grad.reshape(B * m, Q, -1).contiguous()
+        delta = (g * out).sum(-1)  # [B*m, Q]: sum over keys of p * dp, per query
+        dq, dk, dv = torch.empty_like(qf), torch.zeros_like(kf), torch.zeros_like(vf)
+        for i in range(B * m):
+            ki, vt = kf[i], vf[i].transpose(-1, -2)
+            for a in range(0, Q, rows):
+                qc, gc = qf[i, :, a : a + rows], g[i, a : a + rows]  # [N, rows, dh], [rows, dh]
+                p = torch.matmul(qc, ki.transpose(-1, -2)).sub_(lse[i, None, a : a + rows, None]).exp_()  # [N, rows, K]
+                dv[i] += torch.matmul(p.transpose(-1, -2), gc)
+                ds = torch.matmul(gc, vt).sub_(delta[i, None, a : a + rows, None]).mul_(p)
+                dq[i, :, a : a + rows] = torch.matmul(ds, ki)
+                dk[i] += torch.matmul(ds.transpose(-1, -2), qc)
+        return dq.reshape(q.shape), dk.reshape(k.shape), dv.reshape(v.shape), None
 
 
 class CrossViewAttention(nn.Module):

@@ -26,7 +26,7 @@ from torch import nn
 
 from vrkit.data.bev import BEVGrid
 from vrkit.errors import ConfigError, DataError
-from vrkit.nn.efficientnet import efficientnet, efficientnet_stem, run_blocks
+from vrkit.nn.efficientnet import channels_last, efficientnet, efficientnet_stem, run_blocks
 from vrkit.nn.resnet import init_resnet_, resnet_layer
 from vrkit_lss.pooling import FrustumPooler
 
@@ -61,7 +61,7 @@ class CamEncode(nn.Module):
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
         """The 512-channel stride-16 map: the trunk's last two reductions merged by ``up1``."""
-        x = efficientnet_stem(self.trunk, x)
+        x = efficientnet_stem(self.trunk, channels_last(x))
         reductions = []
         for i in range(len(self.trunk._blocks)):
             y = run_blocks(self.trunk, x, i, i + 1)

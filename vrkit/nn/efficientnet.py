@@ -23,7 +23,7 @@ from torch import nn
 
 from vrkit.errors import ConfigError, DataError
 
-__all__ = ["efficientnet", "efficientnet_stem", "run_blocks", "drop_connect_rate"]
+__all__ = ["efficientnet", "efficientnet_stem", "run_blocks", "drop_connect_rate", "channels_last"]
 
 
 def _library():
@@ -50,12 +50,12 @@ def efficientnet(name: str, pretrained: bool | str | os.PathLike | None = None, 
     """
     EfficientNet = _library()
     if pretrained is True:
-        return EfficientNet.from_pretrained(name)
+        return _channels_last(EfficientNet.from_pretrained(name))
     net = EfficientNet.from_name(name)
     if pretrained in (None, False):
         _init_like_tensorflow_(net)
         _calibrate_batch_norms_(net)
-        return net
+        return _channels_last(net)
     if not isinstance(pretrained, (str, os.PathLike)):
         raise ConfigError(f"expected true, false or the path of an efficientnet-pytorch weights file, got {pretrained!r}", key=key)
     path = os.fspath(pretrained)
@@ -78,7 +78,22 @@ def efficientnet(name: str, pretrained: bool | str | os.PathLike | None = None, 
         if tuple(state[k].shape) != tuple(v.shape):
             raise DataError(f"{path}: {k} has shape {list(state[k].shape)}, {name} expects {list(v.shape)}")
     net.load_state_dict(state)
-    return net
+    return _channels_last(net)
+
+
+def _channels_last(net: nn.Module) -> nn.Module:
+    """The trunk's weights in channels-last layout; feed it :func:`channels_last` inputs.
+
+    oneDNN's depthwise convolutions, most of an EfficientNet's time, run about 1.6x faster on a
+    CPU in this layout (``benchmarks/bench_reference_models.py``), with the same results up to
+    float rounding; a state dict is the same whatever the layout.
+    """
+    return net.to(memory_format=torch.channels_last)
+
+
+def channels_last(x: torch.Tensor) -> torch.Tensor:
+    """``x`` in channels-last layout (a no-op when it already is)."""
+    return x.contiguous(memory_format=torch.channels_last)
 
 
 def _init_like_tensorflow_(net: nn.Module) -> None:
