@@ -64,7 +64,7 @@ def _median(fn, repeats: int) -> float:
 
 
 def _forward_backward(fn, *inputs):
-    """A closure running ``fn(*inputs)`` forward and backward (inputs that need gradients get them)."""
+    """A closure running ``fn(*inputs)`` forward and backward (the weights, and inputs that need gradients, get them)."""
 
     def run():
         out = fn(*inputs)
@@ -112,7 +112,7 @@ def _parts(kind: str, model, images, K, E, repeats: int) -> dict[str, float]:
     flat = images.flatten(0, 1)
     out: dict[str, float] = {}
     if kind == "lss":
-        x = ((flat - model.mean) / model.std).requires_grad_()
+        x = (flat - model.mean) / model.std  # images need no gradient: only the weights do
         out["image trunk + depth net"] = _median(_forward_backward(model.camencode, x), repeats)
         with torch.no_grad():
             depth, context = model.lift(images)
@@ -123,7 +123,7 @@ def _parts(kind: str, model, images, K, E, repeats: int) -> dict[str, float]:
         out["BEV encoder"] = _median(_forward_backward(model.bevencode, bev.requires_grad_()), repeats)
     else:
         enc = model.encoder
-        x = ((flat - enc.mean) / enc.std).requires_grad_()
+        x = (flat - enc.mean) / enc.std
         out["image trunk (recomputed in backward)"] = _median(_forward_backward(enc.backbone, x), repeats)
         with torch.no_grad():
             features = [f.detach() for f in enc.backbone(x)]

@@ -61,7 +61,6 @@ class TruncatedEfficientNet(nn.Module):
     def __init__(self, pretrained=None, checkpointing: bool = False):
         super().__init__()
         net = efficientnet("efficientnet-b4", pretrained)
-        net.set_swish(memory_efficient=False)
         groups = [nn.Sequential(net._conv_stem, net._bn0, net._swish)] + [_Blocks(net, a, b) for a, b in _B4_GROUPS]
         self.layers = nn.Sequential(*groups)
         self.checkpointing = checkpointing
@@ -156,7 +155,10 @@ def _rows_per_block(q: torch.Tensor, k: torch.Tensor, block_bytes: int) -> int:
 
 
 class _JointCameraAttention(torch.autograd.Function):
+    # Under CUDA autocast the blocks run in float32: a half-precision sum over 40k keys loses the
+    # normaliser's precision.
     @staticmethod
+    @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)
     def forward(ctx, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, block_bytes: int) -> torch.Tensor:
         B, m, n, Q, _ = q.shape
         rows = _rows_per_block(q, k, block_bytes)
@@ -177,6 +179,7 @@ class _JointCameraAttention(torch.autograd.Function):
         return out.reshape(B, m, Q, -1)
 
     @staticmethod
+    @torch.amp.custom_bwd(device_type="cuda")
     def backward(ctx, grad: torch.Tensor):
         q, k, v, out, lse = ctx.saved_tensors
         B, m, n, Q, _ = q.shape

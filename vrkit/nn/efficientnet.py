@@ -82,12 +82,15 @@ def efficientnet(name: str, pretrained: bool | str | os.PathLike | None = None, 
 
 
 def _channels_last(net: nn.Module) -> nn.Module:
-    """The trunk's weights in channels-last layout; feed it :func:`channels_last` inputs.
+    """The trunk made fast: weights in channels-last layout (feed it :func:`channels_last` inputs)
+    and torch's fused SiLU instead of the library's two-op "memory-efficient" swish.
 
-    oneDNN's depthwise convolutions, most of an EfficientNet's time, run about 1.6x faster on a
-    CPU in this layout (``benchmarks/bench_reference_models.py``), with the same results up to
-    float rounding; a state dict is the same whatever the layout.
+    oneDNN's depthwise convolutions, most of an EfficientNet's time, run about 1.5x faster on a
+    CPU in this layout (``benchmarks/bench_reference_models.py``); the fused SiLU keeps as little
+    for the backward pass (its input) in one kernel instead of five. Both give the same results
+    up to float rounding, and the state dict is the same.
     """
+    net.set_swish(memory_efficient=False)
     return net.to(memory_format=torch.channels_last)
 
 

@@ -99,6 +99,10 @@ def _fit_hint(model: nn.Module, state: Mapping[str, Any]) -> str:
     if not options:
         return ""
     current = getattr(model, "options", {}) or {}
-    if all(current.get(k) == v for k, v in options.items()):
+    if all(_plain(current.get(k)) == _plain(v) for k, v in options.items()):
         return ""  # the right variant, other sizes: the shapes say what differs
     return f"; these weights fit model options {options}"
+
+
+def _plain(value: Any) -> Any:
+    return [_plain(v) for v in value] if isinstance(value, (list, tuple)) else value
