@@ -438,3 +438,29 @@ def test_an_official_checkpoint_is_evaluated_then_fine_tuned_in_one_recipe(offic
     start = torch.load(ckpt, weights_only=True)
     assert not torch.equal(weights["bevencode.up2.4.weight"], start["bevencode.up2.4.weight"])  # it trained from the checkpoint
     assert torch.equal(weights["dx"], start["dx"])
+
+
+def test_cvt_trunk_recomputes_activations_when_they_would_be_large():
+    trunk = CVTModel(grid=GRID, variant="reference").encoder.backbone.train()
+    big, small = torch.empty(24, 3, 224, 480), torch.empty(1, 3, 224, 480)  # 5 GB of activations, 0.2 GB
+    assert trunk.recomputes(big) and not trunk.recomputes(small)
+    assert not trunk.eval().recomputes(big)
+    always = CVTModel(grid=GRID, variant="reference", checkpointing=True).encoder.backbone.train()
+    never = CVTModel(grid=GRID, variant="reference", checkpointing=False).encoder.backbone.train()
+    assert always.recomputes(small) and not never.recomputes(big)
+    with pytest.raises(ConfigError, match="checkpointing must be true, false or 'auto'"):
+        CVTModel(grid=GRID, variant="reference", checkpointing="sometimes")
+
+
+def test_recomputing_the_cvt_trunk_gives_the_same_gradients():
+    grid = BEVGrid(x=(-16.0, 16.0), y=(-16.0, 16.0), resolution=1.0)
+    images, K, E = bev_inputs(1, 2, 64, 96, seed=3)
+    grads = []
+    for checkpointing in (True, False):
+        torch.manual_seed(0)
+        model = CVTModel(grid=grid, variant="reference", checkpointing=checkpointing).train()
+        torch.manual_seed(1)  # the same drop-connect draws
+        model(images, K, E).square().mean().backward()
+        grads.append({n: p.grad for n, p in model.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys()
+    assert all(torch.allclose(grads[0][n], grads[1][n], rtol=1e-4, atol=1e-7) for n in grads[0])

@@ -145,9 +145,11 @@ class CVTModel(BEVModel):
             efficientnet-pytorch weights file, or ``true`` to download them (needs internet).
         center_head: (reference) whether the head has CVT's ``center`` channel (the published
             vehicle model does; ``cvt.yaml`` alone does not).
-        checkpointing: (reference) recompute the trunk's activations in the backward pass instead
-            of keeping them, as the official code does (default; at 224 x 480, batch 4 x 6 cameras
-            a train step needs 4.7 GB instead of 9.8 GB, for about 10% more time).
+        checkpointing: (reference) ``true`` recomputes the trunk's activations in the backward
+            pass instead of keeping them, as the official code always does; ``false`` keeps them;
+            ``"auto"`` (default) recomputes when they would take more than 1 GB. At 224 x 480,
+            batch 4 x 6 cameras, a train step then needs 4.7 GB instead of 9.8 GB, for about 10%
+            more time; one image keeps its 0.2 GB and runs 15% faster.
 
     Shapes:
         ``images [B, N, 3, H, W]``, ``intrinsics [B, N, 3, 3]``, ``extrinsics [B, N, 4, 4]``
@@ -208,7 +210,7 @@ class CVTModel(BEVModel):
         upsamples: int | None = None,
         pretrained: bool | str | None = None,
         center_head: bool | None = None,
-        checkpointing: bool | None = None,
+        checkpointing: bool | str | None = None,
     ):
         super().__init__(grid)
         if variant not in VARIANTS:
@@ -221,8 +223,10 @@ class CVTModel(BEVModel):
                 raise ConfigError(f"option {name!r} does not apply to variant {variant!r}", key=f"model.options.{name}")
         self.variant = variant
         if variant == "reference":
+            if checkpointing not in (None, True, False, "auto"):
+                raise ConfigError(f"checkpointing must be true, false or 'auto', got {checkpointing!r}", key="model.options.checkpointing")
             self._build_reference(grid, pretrained, True if center_head is None else bool(center_head),
-                                  True if checkpointing is None else bool(checkpointing))
+                                  "auto" if checkpointing is None else checkpointing)
         else:
             self._build_compact(grid, backbone or "efficientnet", backbone_size or "small", backbone_weights,
                                 (8, 16) if scales is None else scales, 64 if dim is None else dim, 4 if heads is None else heads,
@@ -256,7 +260,7 @@ class CVTModel(BEVModel):
         self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
 
-    def _build_reference(self, grid, pretrained, center_head: bool, checkpointing: bool) -> None:
+    def _build_reference(self, grid, pretrained, center_head: bool, checkpointing: bool | str) -> None:
         from vrkit_cvt import reference as ref
 
         c, nx, ny = grid.shape

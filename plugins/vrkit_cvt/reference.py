@@ -55,21 +55,39 @@ class _Blocks(nn.Sequential):
         return x
 
 
-class TruncatedEfficientNet(nn.Module):
-    """EfficientNet-B4 to block 10: ``[B, 3, H, W] -> [stride-4 (32 ch), stride-16 (112 ch)]``."""
+#: Bytes the trunk keeps per input pixel for its backward pass (measured: 5.1 GB for 24 images of
+#: 224 x 480), and the amount above which ``checkpointing="auto"`` recomputes instead.
+_KEPT_BYTES_PER_PIXEL = 2000
+_AUTO_CHECKPOINT_BYTES = 1 << 30
 
-    def __init__(self, pretrained=None, checkpointing: bool = False):
+
+class TruncatedEfficientNet(nn.Module):
+    """EfficientNet-B4 to block 10: ``[B, 3, H, W] -> [stride-4 (32 ch), stride-16 (112 ch)]``.
+
+    ``checkpointing``: ``True`` recomputes each block group's activations in the backward pass
+    (as the official code always does), ``False`` keeps them, ``"auto"`` recomputes when they
+    would take more than 1 GB (more than about five 224 x 480 images).
+    """
+
+    def __init__(self, pretrained=None, checkpointing: bool | str = "auto"):
         super().__init__()
         net = efficientnet("efficientnet-b4", pretrained)
         groups = [nn.Sequential(net._conv_stem, net._bn0, net._swish)] + [_Blocks(net, a, b) for a, b in _B4_GROUPS]
         self.layers = nn.Sequential(*groups)
         self.checkpointing = checkpointing
 
+    def recomputes(self, x: torch.Tensor) -> bool:
+        """Whether a training forward pass on ``x`` recomputes its activations in the backward pass."""
+        if not (self.training and torch.is_grad_enabled()) or self.checkpointing is False:
+            return False
+        return self.checkpointing is True or x.shape[0] * x.shape[2] * x.shape[3] * _KEPT_BYTES_PER_PIXEL > _AUTO_CHECKPOINT_BYTES
+
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         x = channels_last(x)
+        recompute = self.recomputes(x)
         out = []
         for layer in self.layers:
-            if self.checkpointing and self.training and torch.is_grad_enabled():
+            if recompute:
                 x = torch.utils.checkpoint.checkpoint(layer, x, use_reentrant=False)
             else:
                 x = layer(x)
@@ -234,7 +252,7 @@ class CrossViewAttention(nn.Module):
 class Encoder(nn.Module):
     """Trunk, BEV queries, and per scale a cross-view attention and two bottlenecks: ``-> [B, 128, h, w]``."""
 
-    def __init__(self, grid: BEVGrid, dim: int = 128, upsamples: int = 3, pretrained=None, checkpointing: bool = False):
+    def __init__(self, grid: BEVGrid, dim: int = 128, upsamples: int = 3, pretrained=None, checkpointing: bool | str = "auto"):
         super().__init__()
         self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1), persistent=False)
