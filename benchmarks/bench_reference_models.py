@@ -124,7 +124,7 @@ def _parts(kind: str, model, images, K, E, repeats: int) -> dict[str, float]:
     else:
         enc = model.encoder
         x = (flat - enc.mean) / enc.std
-        out["image trunk (recomputed in backward)"] = _median(_forward_backward(enc.backbone, x), repeats)
+        out["image trunk"] = _median(_forward_backward(enc.backbone, x), repeats)
         with torch.no_grad():
             features = [f.detach() for f in enc.backbone(x)]
 

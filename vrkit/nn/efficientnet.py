@@ -8,9 +8,9 @@ it is part of the numerics too: vrkit uses the library itself rather than a look
 what lets an official checkpoint give the official outputs.
 
 No ImageNet weights can be downloaded on vrkit's own machines. ``pretrained`` is therefore either
-``None``/``False`` (random initialisation, see :func:`efficientnet`), a path to a local efficientnet-pytorch weights file
-(the state dict of the whole network, as the library's releases are), or ``True``: the library's
-usual download, for machines that have internet.
+``None``/``False`` (random initialisation, see :func:`efficientnet`), a path to a local
+efficientnet-pytorch weights file (the state dict of the whole network, as the library's releases
+are), or ``True``: the library's usual download, for machines that have internet.
 """
 
 from __future__ import annotations
@@ -34,15 +34,15 @@ def _library():
     return EfficientNet
 
 
-def efficientnet(name: str, pretrained: bool | str | os.PathLike | None = None, *, key: str = "model.pretrained") -> nn.Module:
+def efficientnet(name: str, pretrained: bool | str | os.PathLike | None = None, *, key: str = "model.options.pretrained") -> nn.Module:
     """The efficientnet-pytorch network ``name`` (``"efficientnet-b0"``, ...), optionally with ImageNet weights.
 
     Args:
         name: the library's model name.
         pretrained: ``None``/``False``: random weights (the EfficientNet paper's He-normal
-            initialisation and batch-norm statistics of a seeded noise batch); ``True``: download the library's ImageNet
-            weights (needs internet); a path: a local weights file, a state dict of the whole
-            network, read with ``torch.load(weights_only=True)`` and loaded strictly.
+            initialisation and batch-norm statistics of a seeded noise batch); ``True``: download
+            the library's ImageNet weights (needs internet); a path: a local weights file, a state
+            dict of the whole network, read with ``torch.load(weights_only=True)`` and loaded strictly.
         key: the recipe field named in errors.
 
     Raises:
