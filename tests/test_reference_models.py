@@ -464,3 +464,21 @@ def test_recomputing_the_cvt_trunk_gives_the_same_gradients():
         grads.append({n: p.grad for n, p in model.named_parameters() if p.grad is not None})
     assert grads[0].keys() == grads[1].keys()
     assert all(torch.allclose(grads[0][n], grads[1][n], rtol=1e-4, atol=1e-7) for n in grads[0])
+
+
+def test_a_pretrained_file_is_relative_to_the_recipe_and_keyed_by_its_bytes(official_recipe, tmp_path):
+    from vrkit.recipes import build_plan, load_recipe
+
+    path, ckpt = official_recipe
+    (tmp_path / "weights").mkdir()
+    (tmp_path / "weights" / "b0.pth").write_bytes(b"first")
+    path.write_text(path.read_text().replace("options: {variant: reference}", "options: {variant: reference, pretrained: weights/b0.pth}"))
+    recipe = load_recipe(path, [f"model.checkpoint={ckpt}"], registry=_registry())
+    assert recipe.model.options["pretrained"] == str((tmp_path / "weights" / "b0.pth").resolve())
+    before = build_plan(recipe)["train/source"].key
+    (tmp_path / "weights" / "b0.pth").write_bytes(b"second")
+    after = build_plan(load_recipe(path, [f"model.checkpoint={ckpt}"], registry=_registry()))["train/source"].key
+    assert before != after
+    (tmp_path / "weights" / "b0.pth").unlink()
+    with pytest.raises(ConfigError, match=r"model\.options\.pretrained: cannot read"):
+        load_recipe(path, [f"model.checkpoint={ckpt}"], registry=_registry())

@@ -164,6 +164,11 @@ def _absolute_paths(data: dict, base: Path) -> None:
     if isinstance(model, dict) and isinstance(model.get("checkpoint"), str):
         ckpt = Path(model["checkpoint"]).expanduser()
         model["checkpoint"] = str(ckpt if ckpt.is_absolute() else (base / ckpt).resolve())
+    options = model.get("options") if isinstance(model, dict) else None
+    for key in WEIGHT_OPTIONS:
+        if isinstance(options, dict) and isinstance(options.get(key), str):
+            given = Path(options[key]).expanduser()
+            options[key] = str(given if given.is_absolute() else (base / given).resolve())
     rigs = data.get("rigs")
     if not isinstance(rigs, dict):
         return
@@ -338,6 +343,7 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
         if exp.train != train:
             _check_stride(model, exp.train, source, targets, ctx, ("experiments", i, "train", "image_size"))
     checkpoint = _checkpoint(cfg["model"]["checkpoint"], ctx)
+    weight_files = _weight_files(cfg["model"]["options"] or {}, ctx)
     experiments, skipped = _evaluation_only(cfg, experiments, checkpoint, ctx)
     _check_steps(cfg, experiments, checkpoint, ctx)
     _check_trainer(cfg["trainer"], ctx)
@@ -358,6 +364,7 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
         checkpoint=checkpoint,
         min_visibility=float(cfg["grid"]["min_visibility"]),
         skipped=skipped,
+        weight_files=weight_files,
         path=path,
         config=cfg,
     )
@@ -367,16 +374,30 @@ def _checkpoint(value: str | None, ctx: Context) -> Checkpoint | None:
     if value is None:
         return None
     path = Path(value).expanduser().resolve()
+    return Checkpoint(path, _sha256(path, ctx, ("model", "checkpoint"), "a weights file (model.pt or .ckpt)"))
+
+
+def _sha256(path: Path, ctx: Context, where: tuple, expected: str) -> str:
     digest = hashlib.sha256()
     try:
         with path.open("rb") as f:
             for block in iter(lambda: f.read(1 << 20), b""):
                 digest.update(block)
     except IsADirectoryError:
-        raise ctx.error(("model", "checkpoint"), f"{str(path)!r} is a folder; expected a weights file (model.pt or .ckpt)") from None
+        raise ctx.error(where, f"{str(path)!r} is a folder; expected {expected}") from None
     except OSError as err:
-        raise ctx.error(("model", "checkpoint"), f"cannot read {str(path)!r}: {err.strerror}") from None
-    return Checkpoint(path, digest.hexdigest())
+        raise ctx.error(where, f"cannot read {str(path)!r}: {err.strerror}") from None
+    return digest.hexdigest()
+
+
+#: Model options that name a weights file: stage keys hash the file's bytes, not only its name.
+WEIGHT_OPTIONS = ("pretrained", "backbone_weights")
+
+
+def _weight_files(options: Mapping[str, Any], ctx: Context) -> tuple[tuple[str, str], ...]:
+    """``(option, SHA-256)`` of the weights files the model options name (an ImageNet trunk, say)."""
+    return tuple((key, _sha256(Path(options[key]), ctx, ("model", "options", key), "a weights file"))
+                 for key in WEIGHT_OPTIONS if isinstance(options.get(key), str))
 
 
 def _evaluation_only(cfg: dict, experiments: list, checkpoint: Checkpoint | None, ctx: Context) -> tuple[list, tuple[str, ...]]:

@@ -284,6 +284,8 @@ class _Builder:
                   "min_visibility": r.min_visibility, **mode}
         if r.checkpoint is not None:  # by content: a moved file is the same model, an overwritten one is not
             inputs["checkpoint"] = r.checkpoint.sha256
+        if r.weight_files:  # likewise the weights files the model's options name (an ImageNet trunk)
+            inputs["weight_files"] = dict(r.weight_files)
         return self.add(stage_id, "train", deps, inputs, info)
 
     def evaluate(self, stage_id: str, model: str, label: str, exp: Experiment, *, calibration: str | None = None,

@@ -210,6 +210,8 @@ class Recipe:
     min_visibility: float = 0.0
     #: Experiments left out because the recipe evaluates its checkpoint only (``train.max_steps: 0``).
     skipped: tuple[str, ...] = ()
+    #: ``(model option, SHA-256)`` of weights files named in the model's options (``pretrained``).
+    weight_files: tuple[tuple[str, str], ...] = ()
     path: Path | None = None
     config: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
