@@ -233,6 +233,35 @@ def test_resized_rig_and_foreign_rig(exported):
     assert resized.source_rig() == small and resized.frames("val")[2].rig == small
 
 
+def test_resize_then_crop_as_the_lss_loader(exported):
+    """``crop`` keeps a window of the resized images; the principal point moves with it (LSS: 352x198 -> rows 48..176)."""
+    full = _adapter(exported, image_size=(32, 18))
+    cropped = _adapter(exported, image_size=(32, 18), crop=(2, 5, 24, 8))
+    a, b = full.frames("train")[1], cropped.frames("train")[1]
+    assert b.images.shape[-2:] == (8, 24) and b.lidar_depth.shape[-2:] == (8, 24)
+    assert torch.equal(b.images, a.images[..., 5:13, 2:26])
+    Ka, Kb = a.rig.intrinsics_tensor(torch.float64), b.rig.intrinsics_tensor(torch.float64)
+    assert torch.allclose(Kb[:, 0, 2], Ka[:, 0, 2] - 2) and torch.allclose(Kb[:, 1, 2], Ka[:, 1, 2] - 5)
+    assert torch.equal(Kb[:, :2, :2], Ka[:, :2, :2]) and b.rig == cropped.source_rig()
+    assert torch.equal(b.lidar_depth, a.lidar_depth[..., 5:13, 2:26])
+    with pytest.raises(ConfigError, match=r"crop: camera CAM_FRONT_LEFT: crop \[20, 5, 24, 8\].*does not fit in its 32x18 image"):
+        _adapter(exported, image_size=(32, 18), crop=(20, 5, 24, 8)).source_rig()
+    with pytest.raises(ConfigError, match=r"crop: expected crop \[left, top, width, height\]"):
+        _adapter(exported, crop=(1, 2, 3))
+
+
+def test_a_recipe_rig_can_be_resized_then_cropped():
+    from vrkit.rig import load_rig
+
+    rig = load_rig({"preset": "nuscenes_6cam", "resize": [352, 198], "crop": [0, 48, 352, 128]})
+    ref = load_rig({"preset": "nuscenes_6cam", "resize": [352, 198]})
+    cam, full = rig.cameras[0], ref.cameras[0]
+    assert (cam.width, cam.height) == (352, 128)
+    assert cam.intrinsics[1, 2] == pytest.approx(full.intrinsics[1, 2] - 48) and cam.intrinsics[0, 0] == full.intrinsics[0, 0]
+    with pytest.raises(ConfigError, match=r"r.yaml: rigs.source.crop: camera CAM_FRONT"):
+        load_rig({"preset": "nuscenes_front", "crop": [0, 0, 5000, 10]}, file="r.yaml", key="rigs.source")
+
+
 # -- splits ---------------------------------------------------------------------------------------
 
 

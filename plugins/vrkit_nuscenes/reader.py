@@ -122,6 +122,10 @@ class NuScenesAdapter(DatasetAdapter):
         lidar: read LIDAR_TOP points (``lidar_points``) and project them into each camera
             (``lidar_depth``, sparse, metres along the optical axis, 0 where no return).
         image_size: ``(width, height)`` to resize images to on reading (intrinsics follow).
+        crop: ``(left, top, width, height)``: the window of the (resized) images to keep; the
+            principal point follows. The official LSS loader's test-time view is
+            ``image_size: [352, 198], crop: [0, 48, 352, 128]``; CVT's is
+            ``image_size: [480, 270], crop: [0, 46, 480, 224]``.
         skip_bad_frames: leave out key frames with a dangling token, a malformed row or a
             missing image or lidar file, and print how many were skipped, instead of failing.
         sweeps: also serve the camera sweeps between key frames (nuScenes records cameras at
@@ -156,6 +160,7 @@ class NuScenesAdapter(DatasetAdapter):
         motion_compensation: bool = False,
         lidar: bool = True,
         image_size: Sequence[int] | None = None,
+        crop: Sequence[int] | None = None,
         skip_bad_frames: bool = False,
         sweeps: bool = False,
     ) -> None:
@@ -177,6 +182,9 @@ class NuScenesAdapter(DatasetAdapter):
         self.image_size = None if image_size is None else tuple(int(v) for v in image_size)
         if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) <= 0):
             raise ConfigError(f"expected image_size [width, height] > 0, got {list(image_size)}", key="image_size")
+        self.crop = None if crop is None else tuple(int(v) for v in crop)
+        if self.crop is not None and (len(self.crop) != 4 or min(self.crop[:2]) < 0 or min(self.crop[2:]) <= 0):
+            raise ConfigError(f"expected crop [left, top, width, height] in pixels, got {list(crop)}", key="crop")
         self.skip_bad_frames = bool(skip_bad_frames)
         self.sweeps = bool(sweeps)
         if self.sweeps and self.ego_frame != "camera":
@@ -386,7 +394,17 @@ class NuScenesAdapter(DatasetAdapter):
         A recording is calibrated per log, so frames of other logs may carry other rigs.
         """
         native = self._native_rig()
-        return native.resized(*self.image_size) if self.image_size else native
+        rig = native.resized(*self.image_size) if self.image_size else native
+        return self._cropped(rig, self.crop)
+
+    @staticmethod
+    def _cropped(rig: RigSpec, crop: tuple[int, int, int, int] | None) -> RigSpec:
+        if crop is None:
+            return rig
+        try:
+            return rig.cropped(*crop)
+        except ConfigError as err:
+            raise ConfigError(err.message, key="crop") from None
 
     def _native_rig(self) -> RigSpec:
         if self._source is None:
@@ -401,17 +419,15 @@ class NuScenesAdapter(DatasetAdapter):
 
     def frames(self, split: str, rig: RigSpec | None = None) -> Sequence[Frame]:
         records = self._records_of(split)
-        size = None
-        if rig is not None:
-            source = self.source_rig()
-            w, h = rig.cameras[0].width, rig.cameras[0].height
-            if rig != source and rig != self._native_rig().resized(w, h):
-                raise UnsupportedRigError(
-                    f"the nuScenes data set at {self.root} serves only its recorded rig {source.name!r} (optionally resized); "
-                    f"it cannot produce rig {rig.name!r}"
-                )
-            size = (w, h)
-        return _Frames(self, records, size or self.image_size)
+        if rig is None or rig == self.source_rig():
+            return _Frames(self, records, self.image_size, self.crop)
+        w, h = rig.cameras[0].width, rig.cameras[0].height
+        if rig != self._native_rig().resized(w, h):
+            raise UnsupportedRigError(
+                f"the nuScenes data set at {self.root} serves only its recorded rig {self.source_rig().name!r} "
+                f"(optionally resized); it cannot produce rig {rig.name!r}"
+            )
+        return _Frames(self, records, (w, h), None)
 
     # -- reading one frame ------------------------------------------------------------------------
 
@@ -499,7 +515,8 @@ class NuScenesAdapter(DatasetAdapter):
         )
         return world.transform(invert_transform(world_T_ref))
 
-    def read(self, rec: _Record, size: tuple[int, int] | None) -> Frame:
+    def read(self, rec: _Record, size: tuple[int, int] | None, crop: tuple[int, int, int, int] | None = None) -> Frame:
+        """One key frame, its images resized to ``size`` and then cropped to ``crop`` (left, top, width, height)."""
         import cv2
 
         t = self.tables
@@ -507,8 +524,10 @@ class NuScenesAdapter(DatasetAdapter):
         rig = self._rig(rec, world_T_ref, cam_poses)
         if size is not None:
             rig = rig.resized(*size)
+        full = rig
+        rig = self._cropped(rig, crop)
         images = []
-        for sd, cam in zip(rec.cameras, rig.cameras):
+        for sd, cam in zip(rec.cameras, full.cameras):
             path = safe_path(self.root, sd["filename"], what=f"{t.file('sample_data')}: sample_data {sd['token']}")
             bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if bgr is None:
@@ -518,6 +537,9 @@ class NuScenesAdapter(DatasetAdapter):
                 raise DataError(f"sample_data {sd['token']}: image {path} is {bgr.shape[1]}x{bgr.shape[0]}, the table says {sd['width']}x{sd['height']}")
             if (cam.width, cam.height) != (sd["width"], sd["height"]):
                 bgr = cv2.resize(bgr, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+            if crop is not None:
+                left, top, w, h = crop
+                bgr = bgr[top : top + h, left : left + w]
             images.append(torch.from_numpy(np.ascontiguousarray(bgr[..., ::-1].transpose(2, 0, 1))))
         lidar_points = lidar_depth = None
         if self.lidar and rec.lidar is not None:
@@ -560,8 +582,9 @@ class NuScenesAdapter(DatasetAdapter):
 class _Frames(LazyFrames):
     """The lazy frames of one split: indexing reads one key frame's files."""
 
-    def __init__(self, data: NuScenesAdapter, records: list[_Record], size: tuple[int, int] | None) -> None:
-        super().__init__(len(records), functools.partial(_read_record, data, records, size))
+    def __init__(self, data: NuScenesAdapter, records: list[_Record], size: tuple[int, int] | None,
+                 crop: tuple[int, int, int, int] | None = None) -> None:
+        super().__init__(len(records), functools.partial(_read_record, data, records, size, crop))
         self._records = records
 
     def tokens(self) -> list[str]:
@@ -569,8 +592,9 @@ class _Frames(LazyFrames):
         return [r.token for r in self._records]
 
 
-def _read_record(data: NuScenesAdapter, records: list[_Record], size: tuple[int, int] | None, index: int) -> Frame:
-    return data.read(records[index], size)
+def _read_record(data: NuScenesAdapter, records: list[_Record], size: tuple[int, int] | None,
+                 crop: tuple[int, int, int, int] | None, index: int) -> Frame:
+    return data.read(records[index], size, crop)
 
 
 def _slerp(R0: np.ndarray, R1: np.ndarray, alpha: float) -> np.ndarray:

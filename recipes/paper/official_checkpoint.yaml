@@ -10,17 +10,19 @@
 #
 # model525000.pt is the plain state dict nv-tlabs/lift-splat-shoot saves (and releases); it loads
 # strictly into `lss` with `variant: reference`, the published network. For a CVT checkpoint (a
-# Lightning .ckpt of bradyz/cross_view_transformers) use
+# Lightning .ckpt of bradyz/cross_view_transformers) use CVT's view of the images (480x270, top
+# 46 rows cut) and its label definition:
 #     --set model.name=cvt --set model.checkpoint=cvt_nuscenes_vehicles_50k.ckpt \
-#     --set 'train.image_size=[480, 224]' --set data.options.image_size=[480,224] --set data.options.bev=cvt
+#     --set 'data.options.image_size=[480, 270]' --set 'data.options.crop=[0, 46, 480, 224]' \
+#     --set 'rigs.source.resize=[480, 270]' --set 'rigs.source.crop=[0, 46, 480, 224]' --set data.options.bev=cvt
 # The variant's training preset supplies the published optimisation for every train field this file
 # leaves unset (LSS: Adam 1e-3, weight decay 1e-7, gradient clip 5, pos_weight 2.13; CVT: AdamW 4e-3
 # one-cycle, clip 5, focal loss, visibility >= 40%); `vrkit run ... --plan` shows the result.
 #
-# Images are resized to 352x128 whole (vrkit's nuScenes reader does not crop); the official
-# loader resizes to 352x198 and crops 128 rows, so the checkpoint sees a squashed image here and
-# scores below its published 33 IoU even on the source rig. The report's "Domain gap" line gives
-# that source-rig IoU on nuScenes itself beside the built-in world's.
+# Images are seen as the official LSS loader shows them at test time: resized to 352x198, rows
+# 48..175 kept (128 rows), the principal point moved with the crop; the built-in world renders the
+# same cropped cameras. The report's "Domain gap" line gives the source-rig IoU on nuScenes itself
+# (the published checkpoint: 33 vehicle IoU) beside the built-in world's.
 
 name: official_checkpoint
 seed: 0
@@ -30,9 +32,11 @@ data:
   options:
     root: null                   # required: --set data.options.root=PATH
     version: v1.0-trainval
+    cameras: [CAM_FRONT_LEFT, CAM_FRONT, CAM_FRONT_RIGHT, CAM_BACK_LEFT, CAM_BACK, CAM_BACK_RIGHT]   # LSS's order
     bev: lss                     # LSS's vehicle definition (every vehicle.*)
     lidar: false
-    image_size: [352, 128]       # LSS's final_dim
+    image_size: [352, 198]       # LSS's test-time resize of 1600x900 (x0.22) ...
+    crop: [0, 48, 352, 128]      # ... and crop to its final_dim, 128x352
   train_split: train
   test_split: val
   test:                          # evaluation data: the built-in world renders every target rig
@@ -46,7 +50,7 @@ data:
     train_split: train
 
 rigs:
-  source: {preset: nuscenes_6cam, resize: [352, 128]}
+  source: {preset: nuscenes_6cam, resize: [352, 198], crop: [0, 48, 352, 128]}
   sweeps:
     - {pitch: [-10, -5, 5, 10]}
     - {height: [0.2, 0.4, 0.8]}

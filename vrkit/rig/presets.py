@@ -87,7 +87,7 @@ def preset(name: str) -> RigSpec:
     return _PRESETS[name]()
 
 
-_RECIPE_KEYS = ("preset", "file", "name", "perturb", "resize")
+_RECIPE_KEYS = ("preset", "file", "name", "perturb", "resize", "crop")
 
 
 def load_rig(spec: Any, *, file: str | None = None, key: str | None = None) -> RigSpec:
@@ -97,7 +97,8 @@ def load_rig(spec: Any, *, file: str | None = None, key: str | None = None) -> R
         spec: a :class:`RigSpec` (returned as is); a preset name; a path to a rig YAML (relative
             paths are relative to ``file``'s folder when ``file`` is given); an inline rig mapping
             (the rig-file form); or a recipe mapping ``{preset: NAME | file: PATH, perturb: {pitch:
-            10, height: 0.2, ...}, resize: [w, h], name: NEW_NAME}`` in recipe units (degrees, metres).
+            10, height: 0.2, ...}, resize: [w, h], crop: [left, top, w, h], name: NEW_NAME}`` in recipe
+            units (degrees, metres); ``crop`` applies after ``resize``.
         file, key: where ``spec`` came from, for error messages.
 
     Example:
@@ -128,6 +129,14 @@ def load_rig(spec: Any, *, file: str | None = None, key: str | None = None) -> R
             size = _parse.numbers(spec["resize"], length=2, file=file, key=_parse.join(key, "resize"))
             w, h = (_parse.integer(v, file=file, key=_parse.join(_parse.join(key, "resize"), i), positive=True) for i, v in enumerate(size))
             rig = rig.resized(w, h)
+        if "crop" in spec:  # after resize, as LSS's loader does: [left, top, width, height] in pixels
+            where = _parse.join(key, "crop")
+            box = _parse.numbers(spec["crop"], length=4, file=file, key=where)
+            left, top, w, h = (_parse.integer(v, file=file, key=_parse.join(where, i)) for i, v in enumerate(box))
+            try:
+                rig = rig.cropped(left, top, w, h)
+            except ConfigError as err:
+                raise ConfigError(err.message, file=file, key=where) from None
         if spec.get("perturb"):
             deltas = deltas_to_code(spec["perturb"], file=file, key=_parse.join(key, "perturb"))
             rig = rig.perturb(**deltas)

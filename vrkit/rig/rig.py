@@ -205,6 +205,18 @@ class RigSpec:
         """All cameras resized to ``width x height`` (the name is kept: the viewpoint is the same)."""
         return RigSpec(self.name, tuple(c.resized(width, height) for c in self.cameras), self.deltas)
 
+    def cropped(self, left: int, top: int, width: int, height: int) -> "RigSpec":
+        """All cameras seeing the ``width x height`` window at ``(left, top)`` of their images (name kept).
+
+        Raises:
+            RigError: the window does not lie inside a camera's image.
+        """
+        for c in self.cameras:
+            if left < 0 or top < 0 or width <= 0 or height <= 0 or left + width > c.width or top + height > c.height:
+                raise RigError(f"camera {c.name}: crop [{left}, {top}, {width}, {height}] (left, top, width, height) "
+                               f"does not fit in its {c.width}x{c.height} image")
+        return RigSpec(self.name, tuple(c.cropped(left, top, width, height) for c in self.cameras), self.deltas)
+
     # -- files ----------------------------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
