@@ -192,7 +192,7 @@ class LSSModel(BEVModel):
     def _build_reference(self, grid, depths, depth, channels, z_range, pooling, pretrained, image_size) -> None:
         from vrkit_lss import reference as ref
 
-        ref.check_reference_config(grid, depth, z_range)
+        ref.check_reference_config(grid, z_range)
         image_size = tuple(int(v) for v in (REFERENCE["image_size"] if image_size is None else image_size))
         if len(image_size) != 2 or any(v <= 0 or v % 32 for v in image_size):
             raise ConfigError(f"image_size must be [W, H], multiples of 32, got {list(image_size)}", key="model.options.image_size")

@@ -168,7 +168,7 @@ class ReferencePooler(FrustumPooler):
         return reference_cells(points, self.dx, self.bx, self.nx)
 
 
-def check_reference_config(grid: BEVGrid, depth, z_range) -> None:
+def check_reference_config(grid: BEVGrid, z_range) -> None:
     """Refuse what the published architecture cannot do, with the field to change."""
     _, nx, ny = grid.shape
     if nx % 8 or ny % 8:
