@@ -43,8 +43,8 @@ class BEVEncoder(nn.Module):
 
 
 VARIANTS = ("compact", "reference")
-#: The published configuration (``dbound``, ``camC``, ``zbound``, ``final_dim`` as W x H).
-REFERENCE = {"depth": (4.0, 45.0, 1.0), "channels": 64, "z_range": (-10.0, 10.0), "image_size": (352, 128)}
+#: The published configuration (``dbound``, ``camC``, ``final_dim`` as W x H; ``zbound`` is z_range's default).
+REFERENCE = {"depth": (4.0, 45.0, 1.0), "channels": 64, "image_size": (352, 128)}
 _COMPACT_ONLY = ("backbone", "backbone_size", "backbone_weights", "stride", "bev_channels")
 _REFERENCE_ONLY = ("pretrained", "image_size")
 

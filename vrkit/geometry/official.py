@@ -30,6 +30,8 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from vrkit.geometry.transforms import invert_transform, make_transform
+
 if TYPE_CHECKING:
     from vrkit.data.bev import BEVGrid
 
@@ -42,20 +44,6 @@ __all__ = [
     "cvt_bev_to_vrkit",
     "vrkit_bev_to_cvt",
 ]
-
-
-def _rigid(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    E = torch.zeros(*R.shape[:-2], 4, 4, dtype=R.dtype, device=R.device)
-    E[..., :3, :3] = R
-    E[..., :3, 3] = t
-    E[..., 3, 3] = 1
-    return E
-
-
-def _rigid_inverse(E: torch.Tensor) -> torch.Tensor:
-    R, t = E[..., :3, :3], E[..., :3, 3]
-    Rt = R.transpose(-1, -2)
-    return _rigid(Rt, -(Rt @ t.unsqueeze(-1)).squeeze(-1))
 
 
 def from_lss_calibration(
@@ -82,7 +70,7 @@ def from_lss_calibration(
         if post_trans is not None:
             A[..., :2, 2] = post_trans[..., :2]
         K = A @ intrins
-    return K, _rigid(rots, trans)
+    return K, make_transform(rots, trans)
 
 
 def to_lss_calibration(intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -103,12 +91,12 @@ def to_lss_calibration(intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> di
 
 def from_cvt_calibration(intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """vrkit's ``(intrinsics, sensor_to_ego)`` from CVT's intrinsics and ego-to-camera ``extrinsics``."""
-    return intrinsics, _rigid_inverse(extrinsics)
+    return intrinsics, invert_transform(extrinsics)
 
 
 def to_cvt_calibration(intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """CVT's ``(intrinsics, extrinsics)``: the extrinsics turned into ego-to-camera."""
-    return intrinsics, _rigid_inverse(extrinsics)
+    return intrinsics, invert_transform(extrinsics)
 
 
 def cvt_view_matrix(grid: "BEVGrid") -> list[list[float]]:

@@ -159,16 +159,19 @@ def _looks_like_path(value: Any) -> bool:
 
 
 def _absolute_paths(data: dict, base: Path) -> None:
-    """Rig files and the model checkpoint are relative to the recipe that names them, also after an include."""
+    """Rig files, the model checkpoint and weights files in model options are relative to the recipe
+    that names them, also after an include."""
+    def against_base(path: str) -> str:
+        given = Path(path).expanduser()
+        return str(given if given.is_absolute() else (base / given).resolve())
+
     model = data.get("model")
     if isinstance(model, dict) and isinstance(model.get("checkpoint"), str):
-        ckpt = Path(model["checkpoint"]).expanduser()
-        model["checkpoint"] = str(ckpt if ckpt.is_absolute() else (base / ckpt).resolve())
+        model["checkpoint"] = against_base(model["checkpoint"])
     options = model.get("options") if isinstance(model, dict) else None
     for key in WEIGHT_OPTIONS:
         if isinstance(options, dict) and isinstance(options.get(key), str):
-            given = Path(options[key]).expanduser()
-            options[key] = str(given if given.is_absolute() else (base / given).resolve())
+            options[key] = against_base(options[key])
     rigs = data.get("rigs")
     if not isinstance(rigs, dict):
         return
@@ -411,12 +414,20 @@ def _evaluation_only(cfg: dict, experiments: list, checkpoint: Checkpoint | None
         return experiments, ()
     keep, skipped = [], []
     for i, exp in enumerate(experiments):
-        own = cfg["experiments"][i]["train"].get("max_steps") is not None
-        (keep if own or exp.kind in ("source", "source_star") else skipped).append(exp)
+        (keep if _own_steps(cfg, i) or exp.kind in _EVALUATES_A_CHECKPOINT else skipped).append(exp)
     if not keep:
         raise ctx.error(("train", "max_steps"), "0 steps evaluates model.checkpoint, but every experiment must train; "
                         "add a source experiment or give steps")
     return keep, tuple(e.name for e in skipped)
+
+
+#: Experiment kinds whose model can be the checkpoint as it is (no training of their own).
+_EVALUATES_A_CHECKPOINT = ("source", "source_star")
+
+
+def _own_steps(cfg: dict, i: int) -> bool:
+    """Whether experiment ``i`` sets its own ``train.max_steps``."""
+    return cfg["experiments"][i]["train"].get("max_steps") is not None
 
 
 def _check_steps(cfg: dict, experiments: Sequence[Experiment], checkpoint: Checkpoint | None, ctx: Context) -> None:
@@ -427,11 +438,10 @@ def _check_steps(cfg: dict, experiments: Sequence[Experiment], checkpoint: Check
         if exp.train.max_steps > 0:
             continue
         i = position[exp.name]
-        own = cfg["experiments"][i]["train"].get("max_steps") is not None
-        where = ("experiments", i, "train", "max_steps") if own else ("train", "max_steps")
+        where = ("experiments", i, "train", "max_steps") if _own_steps(cfg, i) else ("train", "max_steps")
         if checkpoint is None:
             raise ctx.error(where, "0 steps trains nothing; set model.checkpoint to evaluate a trained model, or give steps")
-        if exp.kind not in ("source", "source_star"):
+        if exp.kind not in _EVALUATES_A_CHECKPOINT:
             raise ctx.error(where, f"experiment {exp.name!r} ({exp.kind}) must train to differ from the checkpoint; "
                             f"give it steps with experiments[{i}].train.max_steps")
 
