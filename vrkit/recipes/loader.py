@@ -331,7 +331,7 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
         eval_data = EvalDataSpec(
             _plugin(registry, "datasets", t["adapter"], t["options"], ctx, ("data", "test", "adapter"), ("data", "test", "options")),
             t["split"], t["train_split"])
-    data_spec = DataSpec(adapter, data["train_split"], data["test_split"], eval_data)
+    data_spec = DataSpec(adapter, data["train_split"], data["test_split"], eval_data, data["val_split"])
     model = _plugin(registry, "bev_models", cfg["model"]["name"], cfg["model"]["options"], ctx, ("model", "name"),
                     ("model", "options"), runner_args=("grid",))
     synths = {
@@ -351,9 +351,11 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
     _check_steps(cfg, experiments, checkpoint, ctx)
     _check_trainer(cfg["trainer"], ctx)
     outputs = OutputsSpec(dir=Path(cfg["outputs"]["dir"]), **{k: v for k, v in cfg["outputs"].items() if k != "dir"})
+    seeds = _seeds(cfg, ctx)
     return Recipe(
         name=cfg["name"],
-        seed=cfg["seed"],
+        seed=seeds[0],
+        seeds=seeds,
         data=data_spec,
         source_rig=source,
         targets=tuple(targets),
@@ -371,6 +373,15 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
         path=path,
         config=cfg,
     )
+
+
+def _seeds(cfg: dict, ctx: Context) -> tuple[int, ...]:
+    """``seeds`` when given (it overrides ``seed``), else ``(seed,)``; each seed once."""
+    seeds = cfg["seeds"] if cfg.get("seeds") is not None else [cfg["seed"]]
+    repeated = sorted({s for s in seeds if seeds.count(s) > 1})
+    if repeated:
+        raise ctx.error(("seeds",), f"seed {repeated[0]} is listed twice; expected distinct seeds, e.g. [0, 1, 2]")
+    return tuple(int(s) for s in seeds)
 
 
 def _checkpoint(value: str | None, ctx: Context) -> Checkpoint | None:

@@ -10,20 +10,23 @@ prepare    split and rig: the source train and test sets, each  adapter (name, o
            oracle trains on it (test and oracle sets from
            ``data.test`` when set, plus the training data's
            own test split for the domain gap)
-fit        synthesizer whose class sets ``requires_fit``        synthesizer, seed, trainer
-transform  synthesizer, target (or a multi-rig set), fraction   synthesizer, target cameras,
-                                                                fraction, seed
+fit        synthesizer whose class sets ``requires_fit``, seed  synthesizer, seed, trainer
+transform  synthesizer, target (or a multi-rig set), fraction,  synthesizer, target cameras,
+           seed                                                 fraction, seed
 train      experiment (and target / fraction where it trains    model, grid, train, trainer,
-           one model each)                                      seed, kind-specific settings
-evaluate   trained model and evaluation rig                     the calibration passed in
+           one model each), seed                                seed, kind-specific settings
+evaluate   trained model and evaluation rig (and the val split  the calibration passed in
+           of NVS models with several fractions)
 report     the whole run                                        outputs, experiments, targets
 ========== ==================================================== ===============================
 
-Prepared data does not depend on the recipe's ``seed``: the adapter's options fix the frames (give
+Prepared data does not depend on the recipe's seeds: the adapter's options fix the frames (give
 it its own seed option). It does depend on the ``grid``, which its BEV labels are rasterised on.
 Stage ids are readable paths (``train/oracle/pitch+4``); ``--only`` matches them with shell
-patterns. Identical work (say ``source`` and ``source_star`` both needing the source
-model) is one stage.
+patterns. With several ``seeds`` every seeded stage id ends in ``/seed<N>``
+(``train/oracle/pitch+4/seed1``); a seed's keys are the same whichever other seeds run beside
+it, so adding a seed reuses the others' stages. Identical work (say ``source`` and
+``source_star`` both needing the source model) is one stage.
 
 A runner must use only a stage's ``inputs``, its ``info`` labels and its dependencies' outputs,
 so that the key really covers everything the output depends on.
@@ -207,6 +210,13 @@ class _Builder:
         self.stages: dict[str, Stage] = {}
         self.by_key: dict[tuple[str, str], str] = {}
         self.code = _code_version()
+        self.seed = recipe.seeds[0]
+        self.tag = ""  # the seed's stage id suffix, when there are several
+
+    def for_seed(self, seed: int) -> None:
+        """Plan the following stages for ``seed``."""
+        self.seed = seed
+        self.tag = f"/seed{seed}" if len(self.recipe.seeds) > 1 else ""
 
     def add(self, stage_id: str, kind: str, deps: Sequence[str], inputs: dict, info: dict | None = None) -> str:
         """Add a stage unless the same work (kind and key) is already planned; return its id."""
@@ -224,11 +234,12 @@ class _Builder:
     # -- stage factories --------------------------------------------------------------------
 
     def prepare(self, label: str, role: str, domain: str | None = None) -> str:
-        """Frames of rig ``label`` for ``role`` (``train`` or ``test``).
+        """Frames of rig ``label`` for ``role`` (``train``, ``test`` or ``val``).
 
-        The source model trains on the training data; every test set and every oracle's training
-        set come from the evaluation data (``data.test``, which defaults to the training data).
-        ``domain="train"`` for a test set asks for the training data's own test split instead.
+        The source model trains on the training data; every test set, validation set and every
+        oracle's training set come from the evaluation data (``data.test``, which defaults to the
+        training data): the adapter that serves the target rigs. ``domain="train"`` for a test
+        set asks for the training data's own test split instead.
         """
         r = self.recipe
         if domain is None:
@@ -250,11 +261,11 @@ class _Builder:
             return None
         r = self.recipe
         return self.add(
-            f"fit/{synth}",
+            f"fit/{synth}{self.tag}",
             "fit",
             (self.prepare(SOURCE, "train"),),
-            {"synthesizer": ref, "seed": r.seed, "trainer": _trainer(r)},
-            {"synthesizer": synth},
+            {"synthesizer": ref, "seed": self.seed, "trainer": _trainer(r)},
+            {"synthesizer": synth, "seed": self.seed},
         )
 
     def transform(self, synth: str, labels: Sequence[str], fraction: float, group: str) -> str:
@@ -264,38 +275,48 @@ class _Builder:
         if fitted:
             deps.append(fitted)
         return self.add(
-            f"transform/{synth}/{group}/{fraction:g}",
+            f"transform/{synth}/{group}/{fraction:g}{self.tag}",
             "transform",
             deps,
             {
                 "synthesizer": r.synthesizers[synth],
                 "targets": [_cameras(r.rig(t)) for t in labels],
                 "fraction": fraction,
-                "seed": r.seed,
+                "seed": self.seed,
             },
-            {"synthesizer": synth, "targets": list(labels), "fraction": fraction},
+            {"synthesizer": synth, "targets": list(labels), "fraction": fraction, "seed": self.seed},
         )
 
     def train(self, stage_id: str, exp: Experiment, deps: Sequence[str], mode: dict, info: dict) -> str:
         r = self.recipe
         spec = exp.train or r.train
         train = {k: v for k, v in spec.to_dict().items() if k not in _NOT_RESULTS["train"]}
-        inputs = {"model": r.model, "grid": r.grid, "train": train, "trainer": _trainer(r), "seed": r.seed,
+        inputs = {"model": r.model, "grid": r.grid, "train": train, "trainer": _trainer(r), "seed": self.seed,
                   "min_visibility": r.min_visibility, **mode}
         if r.checkpoint is not None:  # by content: a moved file is the same model, an overwritten one is not
             inputs["checkpoint"] = r.checkpoint.sha256
         if r.weight_files:  # likewise the weights files the model's options name (an ImageNet trunk)
             inputs["weight_files"] = dict(r.weight_files)
-        return self.add(stage_id, "train", deps, inputs, info)
+        return self.add(stage_id + self.tag, "train", deps, inputs, {**info, "seed": self.seed})
 
     def evaluate(self, stage_id: str, model: str, label: str, exp: Experiment, *, calibration: str | None = None,
-                 fraction: float | None = None, domain: str | None = None) -> str:
+                 fraction: float | None = None, domain: str | None = None, role: str = "test") -> str:
+        """Evaluate ``model`` on rig ``label``'s ``role`` split (``test``, or ``val`` for choices)."""
         r = self.recipe
         inputs = {"calibration": None if calibration is None else _cameras(r.rig(calibration)),
                   "min_visibility": r.min_visibility}
         info = {"experiment": exp.name, "kind": exp.kind, "rig": TRAIN_DATA if domain == "train" else label,
-                "deltas": r.deltas(label), "fraction": fraction, "model": model}
-        return self.add(stage_id, "evaluate", (model, self.prepare(label, "test", domain)), inputs, info)
+                "deltas": r.deltas(label), "fraction": fraction, "model": model, "seed": self.seed, "split": role}
+        return self.add(stage_id + self.tag, "evaluate", (model, self.prepare(label, role, domain)), inputs, info)
+
+    def nvs_evaluations(self, exp: Experiment, model: str, label: str, fraction: float) -> list[str]:
+        """The test evaluation of an NVS model, and with several fractions and a validation split
+        the validation one the report picks the fraction by."""
+        base = f"evaluate/{exp.name}/{label}/{fraction:g}"
+        out = [self.evaluate(base, model, label, exp, fraction=fraction)]
+        if len(exp.fractions) > 1 and self.recipe.data.val_split is not None:
+            out.append(self.evaluate(f"{base}/val", model, label, exp, fraction=fraction, role="val"))
+        return out
 
     # -- experiments ------------------------------------------------------------------------
 
@@ -337,16 +358,14 @@ class _Builder:
                                        {"mode": "nvs", "fraction": fraction}, {**info, "fraction": fraction})
                     # One model for every rig: the source rig too, where it must not have lost accuracy.
                     for label in (SOURCE, *exp.targets):
-                        evals.append(self.evaluate(f"evaluate/{exp.name}/{label}/{fraction:g}", model, label, exp,
-                                                   fraction=fraction))
+                        evals.extend(self.nvs_evaluations(exp, model, label, fraction))
                 else:
                     for label in exp.targets:
                         data = self.transform(synth, [label], fraction, label)
                         model = self.train(f"train/{exp.name}/{label}/{fraction:g}", exp, [source_train, data],
                                            {"mode": "nvs", "fraction": fraction},
                                            {**info, "rig": label, "fraction": fraction})
-                        evals.append(self.evaluate(f"evaluate/{exp.name}/{label}/{fraction:g}", model, label, exp,
-                                                   fraction=fraction))
+                        evals.extend(self.nvs_evaluations(exp, model, label, fraction))
         else:  # the schema refuses other kinds; this guards additions to EXPERIMENT_KINDS
             raise ConfigError(f"no plan for experiment kind {exp.kind!r}", key=f"experiments.{exp.name}")
         return evals
@@ -362,8 +381,10 @@ def build_plan(recipe: Recipe) -> Plan:
     """
     b = _Builder(recipe)
     evals: list[str] = []
-    for exp in recipe.experiments:
-        evals.extend(b.experiment(exp))
+    for seed in recipe.seeds:
+        b.for_seed(seed)
+        for exp in recipe.experiments:
+            evals.extend(b.experiment(exp))
     outputs = recipe.outputs.to_dict()
     b.add(
         "report",
@@ -375,6 +396,7 @@ def build_plan(recipe: Recipe) -> Plan:
             "experiments": [{k: v for k, v in e.to_dict().items() if k != "train"} for e in recipe.experiments],
             "targets": {t.name: recipe.deltas(t.name) for t in recipe.targets},
             "name": recipe.name,
+            "seeds": list(recipe.seeds),
         },
         {"dir": outputs["dir"]},
     )

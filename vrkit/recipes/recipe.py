@@ -83,6 +83,9 @@ class DataSpec:
     train_split: str = "train"
     test_split: str = "test"
     test: EvalDataSpec | None = None
+    #: Held-out training-town split of the adapter serving the target rigs, for choices test data
+    #: must not make (the NVS fraction per target); None: no such choice is made.
+    val_split: str | None = None
 
     @property
     def options(self) -> dict[str, Any]:
@@ -98,7 +101,11 @@ class DataSpec:
         return self.test.adapter if domain == "eval" and self.test is not None else self.adapter
 
     def split_for(self, domain: str, role: str) -> str:
-        """The split of ``role`` (``"train"`` or ``"test"``) in ``domain``."""
+        """The split of ``role`` (``"train"``, ``"test"`` or ``"val"``) in ``domain``."""
+        if role == "val":
+            if self.val_split is None:
+                raise ConfigError("the recipe has no data.val_split")
+            return self.val_split
         if domain == "eval" and self.test is not None:
             return self.test.train_split if role == "train" else self.test.split
         return self.train_split if role == "train" else self.test_split
@@ -214,6 +221,12 @@ class Recipe:
     weight_files: tuple[tuple[str, str], ...] = ()
     path: Path | None = None
     config: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    #: Every trained model, Worldsheet fit and transform runs once per seed; ``seed`` is the first.
+    seeds: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.seeds:
+            object.__setattr__(self, "seeds", (self.seed,))
 
     def to_dict(self) -> dict[str, Any]:
         return copy.deepcopy(self.config)

@@ -512,6 +512,12 @@ RECIPE = Section(
     {
         "name": Field(Str(safe=True), None, "the experiment's name; default: the recipe file's stem"),
         "seed": Field(Int(min=0), 0, "seed of every random choice (initialisation, frame subsets, augmentation)"),
+        "seeds": Field(
+            ListOf(Int(min=0), min_len=1),
+            None,
+            "run every trained model, Worldsheet fit and NVS transform once per seed (e.g. [0, 1, 2]); the "
+            "report gives mean, standard deviation and a 95% t-interval per cell; default: [seed]",
+        ),
         "data": Field(
             Section(
                 {
@@ -519,6 +525,13 @@ RECIPE = Section(
                     "options": _options,
                     "train_split": Field(Str(), "train", "split used for training"),
                     "test_split": Field(Str(), "test", "split used for evaluation (unless data.test is set)"),
+                    "val_split": Field(
+                        Str(),
+                        None,
+                        "held-out split of the training towns (procedural: `val`) for choices no test frame may "
+                        "make: the NVS fraction per target, step counts and learning rates; it is read from the "
+                        "adapter that serves the target rigs",
+                    ),
                     "test": Field(
                         Section(
                             {

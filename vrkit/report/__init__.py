@@ -29,7 +29,20 @@ from vrkit.recipes import SOURCE, Recipe, build_plan
 from vrkit.recipes.plan import TRAIN_DATA
 from vrkit.recipes.schema import DELTA_NAMES
 from vrkit.report.figures import bev_picture, camera_picture, delta_plot, example_row, png
-from vrkit.report.tables import make_rows, markdown_table, rows_to_csv, rows_to_json
+from vrkit.report.stats import INTERVAL_METHOD, TEST_METHOD, paired_test
+from vrkit.report.tables import (
+    VAL_BEST,
+    compare_methods,
+    make_rows,
+    markdown_table,
+    mean_gaps,
+    plus_minus,
+    rows_to_csv,
+    rows_to_json,
+    select_fractions,
+    summarize_rows,
+    with_val_choice,
+)
 
 __all__ = ["write_report", "collect", "plot_series"]
 
@@ -61,27 +74,33 @@ def collect(recipe: Recipe, out: Path) -> dict[str, Any]:
     return found
 
 
-def plot_series(rows: list[dict], delta: str) -> dict[str, list[tuple[float, float]]]:
+def plot_series(rows: list[dict], delta: str) -> dict[str, list[tuple[float, ...]]]:
     """``{method: [(delta value, iou)]}`` for the rigs that move along ``delta`` (and the source rig).
 
+    ``rows`` are summary rows (or the rows of one seed). Where a row has an interval over seeds
+    the point is ``(delta value, mean iou, half-width)``: the plot draws it as an error bar.
     A rig counts when ``delta`` is one of its non-zero deltas (paired sweeps plot against each
     of their deltas); the source rig gives the point at 0. Methods evaluated only on targets
     (source*, oracle) take the source model's source-rig IoU at 0: on the source rig the source
     model *is* their model.
     """
-    series: dict[str, list[tuple[float, float]]] = {}
-    source_at_0 = next((r["iou"] for r in rows if r["kind"] == "source" and r["rig"] == SOURCE), None)
+    def point(x: float, r: dict) -> tuple[float, ...]:
+        lo, hi = r.get("iou_ci_low"), r.get("iou_ci_high")
+        return (x, r["iou"]) if lo is None or hi is None else (x, r["iou"], (hi - lo) / 2)
+
+    series: dict[str, list[tuple[float, ...]]] = {}
+    source_row = next((r for r in rows if r["kind"] == "source" and r["rig"] == SOURCE), None)
     for r in rows:
         moved = [d for d in DELTA_NAMES if abs(r[d]) > 1e-12]
         if r["rig"] == SOURCE or not moved:
-            series.setdefault(r["method"], []).append((0.0, r["iou"]))
+            series.setdefault(r["method"], []).append(point(0.0, r))
         elif delta in moved:
-            series.setdefault(r["method"], []).append((r[delta], r["iou"]))
+            series.setdefault(r["method"], []).append(point(r[delta], r))
     for r in rows:
-        if r["kind"] in ("source_star", "oracle") and source_at_0 is not None:
+        if r["kind"] in ("source_star", "oracle") and source_row is not None:
             pts = series.setdefault(r["method"], [])
-            if not any(x == 0.0 for x, _ in pts):
-                pts.append((0.0, source_at_0))
+            if not any(p[0] == 0.0 for p in pts):
+                pts.append(point(0.0, source_row))
     return {m: p for m, p in series.items() if len(p) > 0}
 
 
@@ -172,26 +191,37 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
     found = collect(recipe, out)
     rig_order = [TRAIN_DATA, SOURCE, *recipe.target_names] if recipe.data.cross_domain else [SOURCE, *recipe.target_names]
     rows = make_rows([(s.info, m) for s, _, m, _ in found["evaluate"]], rig_order)
+    study = summarize_study(recipe, rows)
+    summary = study["summary"]
     trains = {k: {"seconds": v.get("seconds"), **(v.get("summary") or {})} for k, v in found["train"].items()}
     meta = {
         "recipe": recipe.name,
+        "seeds": list(recipe.seeds),
+        "statistics": {"interval": INTERVAL_METHOD, "test": TEST_METHOD,
+                       "gap_recovered": "computed per seed from that seed's source and oracle, then summarised",
+                       "fraction_choice": "per NVS experiment and target, the fraction with the best mean IoU on "
+                                          "data.val_split (never the test split)"},
         "written": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "classes": list(recipe.grid.class_names),
         "missing": found["missing"],
         "train": trains,
         "units": {"yaw": "deg", "pitch": "deg", "roll": "deg", "height": "m", "depth": "m", "lateral": "m"},
-        "domain": domain_gap(recipe, rows),
+        "domain": domain_gap(recipe, summary),
         "min_visibility": recipe.min_visibility,
         "model": model_summary(recipe),
     }
-    _write(out / "results.csv", rows_to_csv(rows))
-    _write(out / "results.json", rows_to_json(rows, meta))
+    _write(out / "results.csv", rows_to_csv([*rows, *summary]))
+    _write(out / "results.json", rows_to_json(rows, {**meta, "summary": _clean(summary), "mean_gap": study["mean_gap"],
+                                                     "fraction_choice": study["fraction_choice_list"],
+                                                     "comparisons": study["comparisons"]}))
 
     plots: dict[str, bytes] = {}
-    if recipe.outputs.plots and rows:
-        moving = [d for d in DELTA_NAMES if any(abs(r[d]) > 1e-12 for r in rows)]
+    shown = study["shown"]
+    if recipe.outputs.plots and shown:
+        moving = [d for d in DELTA_NAMES if any(abs(r[d]) > 1e-12 for r in shown)]
+        bars = " (bars: 95% interval over seeds)" if len(recipe.seeds) > 1 else ""
         for d in moving:
-            plots[d] = delta_plot(d, plot_series(rows, d), title=f"{recipe.name}: IoU against {d}")
+            plots[d] = delta_plot(d, plot_series(shown, d), title=f"{recipe.name}: IoU against {d}{bars}")
             _write(out / "plots" / f"iou_vs_{d}.png", plots[d])
     examples = _bev_examples(recipe, found, int(recipe.outputs.examples))
     for rig, data in examples.items():
@@ -200,13 +230,90 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
     for name, data in nvs.items():
         _write(out / "examples" / f"nvs_{name}.png", data)
 
-    table = markdown_table(rows, rig_order)
-    md = _markdown(recipe, rows, table, meta, plots, examples, nvs)
+    tables = {"main": markdown_table(shown, rig_order, mean_gap=study["mean_gap"] if _has_gap(shown) else None),
+              "fractions": markdown_table(study["fraction_rows"], rig_order) if study["fraction_rows"] else "",
+              "choice": _choice_table(study["fraction_choice"]),
+              "comparisons": _comparison_table(study["comparisons"])}
+    md = _markdown(recipe, rows, tables, meta, plots, examples, nvs)
     _write(out / "report.md", md)
     if recipe.outputs.html:
-        _write(out / "report.html", _html(recipe, table, rows, meta, plots, examples, nvs))
+        _write(out / "report.html", _html(recipe, tables, rows, meta, plots, examples, nvs))
     missing = f", {len(found['missing'])} evaluations not run yet" if found["missing"] else ""
-    return f"{len(rows)} results{missing}; report in {out / 'report.md'}"
+    seeds = f" over {len(recipe.seeds)} seeds" if len(recipe.seeds) > 1 else ""
+    return f"{len(rows)} results{seeds}{missing}; report in {out / 'report.md'}"
+
+
+def _clean(rows: list[dict]) -> list[dict]:
+    return json.loads(rows_to_json(rows, {}))["results"]
+
+
+def _has_gap(rows: list[dict]) -> bool:
+    return any(r.get("gap_recovered") is not None and r["kind"] not in ("source", "oracle") for r in rows)
+
+
+def default_pairs(shown: list[dict]) -> list[tuple[str, str]]:
+    """What the report tests: every method against the source model (does it help?), and every
+    two NVS methods against each other (which synthesizer is better?)."""
+    kinds = {r["method"]: r["kind"] for r in shown}
+    source = [m for m, k in kinds.items() if k == "source"]
+    others = [m for m, k in kinds.items() if k not in ("source", "oracle")]
+    pairs = [(m, source[0]) for m in others] if source else []
+    nvs = [m for m in others if kinds[m] == "nvs"]
+    pairs += [(a, b) for i, a in enumerate(nvs) for b in nvs[i + 1:]]
+    return pairs
+
+
+def summarize_study(recipe: Recipe, rows: list[dict]) -> dict[str, Any]:
+    """Everything the report derives from the per-seed rows.
+
+    ``summary``: one row per cell (mean, sd, interval); ``shown``: the cells of the main table (an
+    NVS experiment with a validation choice shows its ``@val`` row, not each fraction);
+    ``fraction_rows``: the per-fraction cells left out of it; ``fraction_choice``; ``mean_gap``
+    per method; ``comparisons``: paired tests per rig and on the mean gap.
+    """
+    choice = select_fractions(rows)
+    full = with_val_choice(rows, choice)
+    summary = summarize_rows(full)
+    chosen_exps = {exp for exp, _ in choice}
+    per_fraction = [r for r in summary if r["kind"] == "nvs" and r["experiment"] in chosen_exps and not r["method"].endswith(f"@{VAL_BEST}")]
+    shown = [r for r in summary if r not in per_fraction]
+    gaps = mean_gaps(full, recipe.target_names)
+    pairs = default_pairs(shown)
+    comparisons = compare_methods(full, pairs)
+    for a, b in pairs:  # the same test on the per-seed gap averaged over the targets
+        ga, gb = gaps.get(a), gaps.get(b)
+        if ga and gb:
+            seeds = sorted(set(ga["per_seed"]) & set(gb["per_seed"]))
+            if seeds:
+                test = paired_test([ga["per_seed"][s] for s in seeds], [gb["per_seed"][s] for s in seeds])
+                comparisons.append({"rig": "mean gap", "a": a, "b": b, "seeds": seeds, **test})
+    return {"summary": summary, "shown": shown, "fraction_rows": per_fraction, "fraction_choice": choice,
+            "fraction_choice_list": [{"experiment": e, "rig": r, "fraction": f} for (e, r), f in choice.items()],
+            "mean_gap": {m: {k: v for k, v in g.items() if k != "per_seed"} | {"per_seed": {str(s): x for s, x in g["per_seed"].items()}}
+                         for m, g in gaps.items()},
+            "comparisons": comparisons}
+
+
+def _choice_table(choice: dict) -> str:
+    if not choice:
+        return ""
+    lines = ["| experiment | rig | fraction picked on the validation split |", "|---|---|---|"]
+    lines += [f"| {e} | {r} | {f:g} |" for (e, r), f in choice.items()]
+    return "\n".join(lines)
+
+
+def _comparison_table(comparisons: list[dict]) -> str:
+    if not any(c["n"] >= 2 for c in comparisons):
+        return ""
+    lines = ["| rig | method | against | seeds | mean difference (95% interval) | p | significant |", "|---|---|---|---|---|---|---|"]
+    for c in comparisons:
+        if c["n"] < 2:
+            continue
+        pct = c["rig"] == "mean gap"
+        scale, unit = (100, " pp") if pct else (1, "")
+        diff = f"{scale * c['mean_diff']:+.{0 if pct else 3}f}{unit} ({scale * c['ci_low']:+.{0 if pct else 3}f}, {scale * c['ci_high']:+.{0 if pct else 3}f})"
+        lines.append(f"| {c['rig']} | {c['a']} | {c['b']} | {c['n']} | {diff} | {c['p']:.3f} | {'yes' if c['significant'] else 'no'} |")
+    return "\n".join(lines)
 
 
 def domain_gap(recipe: Recipe, rows: list[dict]) -> dict[str, Any] | None:
@@ -284,11 +391,38 @@ def _train_lines(meta: dict) -> list[str]:
     return lines
 
 
-def _markdown(recipe, rows, table, meta, plots, examples, nvs) -> str:
+def _seeds_note(recipe: Recipe) -> str:
+    seeds = recipe.seeds
+    if len(seeds) < 2:
+        return (f" One seed ({seeds[0]}): no interval; run `--set seeds=[0,1,2]` for means with 95% intervals "
+                "(differences of a few points between cells are within seed noise).")
+    return (f" Mean over {len(seeds)} seeds ({', '.join(map(str, seeds))}) ± the half-width of the {INTERVAL_METHOD}; "
+            "the gap share is computed per seed (that seed's source and oracle), then summarised. Mean gap: the share "
+            "averaged over the targets, per seed, then summarised.")
+
+
+def _statistics_lines(recipe: Recipe, tables: dict) -> list[str]:
+    lines = []
+    if tables["choice"]:
+        lines += ["## NVS fractions", "",
+                  f"Each NVS experiment trains with several fractions of re-rendered frames; the `@{VAL_BEST}` row takes, per "
+                  f"target, the fraction whose models score best on the validation split `{recipe.data.val_split}` "
+                  "(held-out scenes of the training towns), never on test frames.", "", tables["choice"], "",
+                  "Every fraction on the test split:", "", tables["fractions"], ""]
+    if tables["comparisons"]:
+        lines += ["## Paired comparisons", "",
+                  f"Test: {TEST_METHOD}. Differences are `method` minus `against` in IoU (mean gap: in percentage points of "
+                  "the gap share). With three seeds a difference needs to be large and consistent to be significant.", "",
+                  tables["comparisons"], ""]
+    return lines
+
+
+def _markdown(recipe, rows, tables, meta, plots, examples, nvs) -> str:
     lines = [f"# vrkit report: {recipe.name}", "", f"Written {meta['written']}. Classes: {', '.join(meta['classes'])}.",
              "Dataset-level IoU (logits > 0) on the test split, per rig. In parentheses: the share of the "
              "source-to-oracle gap the method recovers on that rig, (IoU - IoU_source) / (IoU_oracle - IoU_source)."
-             + _visibility_note(recipe), "", _model_line(meta), "", table, ""]
+             + _visibility_note(recipe) + _seeds_note(recipe), "", _model_line(meta), "", tables["main"], ""]
+    lines += _statistics_lines(recipe, tables)
     if meta["missing"]:
         lines += [f"Not run yet: {', '.join(meta['missing'])}", ""]
     lines += _domain_lines(meta)
@@ -316,7 +450,7 @@ def _md_table_to_html(table: str) -> str:
     return "\n".join(out)
 
 
-def _html(recipe, table, rows, meta, plots, examples, nvs) -> str:
+def _html(recipe, tables, rows, meta, plots, examples, nvs) -> str:
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'>",
         f"<title>vrkit report: {html.escape(recipe.name)}</title>",
@@ -325,10 +459,17 @@ def _html(recipe, table, rows, meta, plots, examples, nvs) -> str:
         "td:first-child,th:first-child{text-align:left}img{max-width:100%;margin:4px 0}</style></head><body>",
         f"<h1>vrkit report: {html.escape(recipe.name)}</h1>",
         f"<p>Written {html.escape(meta['written'])}. Dataset-level IoU (logits &gt; 0) per rig; in parentheses the "
-        f"share of the source-to-oracle gap recovered.{html.escape(_visibility_note(recipe))}</p>",
+        f"share of the source-to-oracle gap recovered.{html.escape(_visibility_note(recipe) + _seeds_note(recipe)).replace('`', '')}</p>",
         f"<p>{html.escape(_model_line(meta)).replace('`', '')}</p>",
-        _md_table_to_html(table),
+        _md_table_to_html(tables["main"]),
     ]
+    for line in _statistics_lines(recipe, tables):
+        if line.startswith("|"):
+            parts.append(_md_table_to_html(line))
+        elif line.startswith("## "):
+            parts.append(f"<h2>{html.escape(line[3:])}</h2>")
+        elif line:
+            parts.append(f"<p>{html.escape(line).replace('`', '')}</p>")
     if meta["missing"]:
         parts.append(f"<p>Not run yet: {html.escape(', '.join(meta['missing']))}</p>")
     domain = _domain_lines(meta)

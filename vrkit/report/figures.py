@@ -33,7 +33,10 @@ def png(image_rgb: np.ndarray) -> bytes:
 
 
 def delta_plot(delta: str, series: Mapping[str, Sequence[tuple[float, float]]], title: str = "") -> bytes:
-    """IoU against one delta, one line per method: ``series = {method: [(delta, iou), ...]}``."""
+    """IoU against one delta, one line per method: ``series = {method: [(delta, iou), ...]}``.
+
+    A point ``(delta, iou, half_width)`` gets an error bar of ``± half_width`` (the interval over seeds).
+    """
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -45,9 +48,13 @@ def delta_plot(delta: str, series: Mapping[str, Sequence[tuple[float, float]]], 
         pts = sorted(points)
         if not pts:
             continue
-        xs, ys = zip(*pts)
+        xs, ys = [p[0] for p in pts], [p[1] for p in pts]
         style = styles.get(name, {})
-        ax.plot(xs, ys, marker="o", ms=4, label=name, **style)
+        (line,) = ax.plot(xs, ys, marker="o", ms=4, label=name, **style)
+        bars = [(p[0], p[1], p[2]) for p in pts if len(p) > 2 and p[2] is not None]
+        if bars:
+            bx, by, be = zip(*bars)
+            ax.errorbar(bx, by, yerr=be, fmt="none", ecolor=line.get_color(), elinewidth=1, capsize=3, alpha=0.8)
     unit = _UNITS.get(delta, "m")
     ax.set_xlabel(f"{delta} change ({unit})")
     ax.set_ylabel("IoU")

@@ -1,14 +1,22 @@
-"""Results rows from finished evaluate stages, the gap recovered, and the CSV / JSON / Markdown tables.
+"""Results rows from finished evaluate stages, the gap recovered, summaries over seeds, paired
+comparisons, and the CSV / JSON / Markdown tables.
 
-One row per evaluate stage::
+One row per evaluate stage (per seed)::
 
-    experiment, kind, method, fraction, rig, <delta columns in recipe units>, iou, iou/<class>..., gap_recovered
+    row=seed, seed, split, experiment, kind, method, fraction, rig, <delta columns in recipe units>,
+    iou, iou/<class>..., frames, gap_recovered
 
-``method`` is the experiment name, with ``@<fraction>`` for nvs experiments. The share of the
-source-to-oracle gap a method recovers on a rig is
+and one summary row per cell (method and rig, test split), with the mean over seeds in ``iou``
+and ``gap_recovered`` and their spread beside them (:func:`summarize_rows`; the interval is
+:data:`vrkit.report.stats.INTERVAL_METHOD`).
+
+``method`` is the experiment name, with ``@<fraction>`` for nvs experiments, and ``@val`` for the
+fraction picked per target on the validation split (``data.val_split``; never on test frames).
+The share of the source-to-oracle gap a method recovers on a rig is
 ``(IoU_method - IoU_source) / (IoU_oracle - IoU_source)``, where source and oracle are the
-experiments of those kinds on the same rig; it is left empty when either is missing or when the
-gap is smaller than :data:`MIN_GAP` (a ratio of two tiny differences means nothing).
+experiments of those kinds on the same rig *and seed*; it is computed per seed and then
+summarised, and left empty when either is missing or when the gap is smaller than
+:data:`MIN_GAP` (a ratio of two tiny differences means nothing).
 """
 
 from __future__ import annotations
@@ -20,9 +28,12 @@ import math
 from typing import Any, Mapping, Sequence
 
 from vrkit.recipes.schema import DELTA_NAMES
+from vrkit.report.stats import paired_test, summarize
 from vrkit.rig.rig import deltas_to_recipe
 
-__all__ = ["ResultRow", "make_rows", "add_gap", "rows_to_csv", "rows_to_json", "markdown_table", "MIN_GAP", "method_name"]
+__all__ = ["ResultRow", "make_rows", "add_gap", "rows_to_csv", "rows_to_json", "markdown_table", "MIN_GAP", "method_name",
+           "summarize_rows", "select_fractions", "with_val_choice", "mean_gaps", "compare_methods", "VAL_BEST",
+           "plus_minus"]
 
 #: Oracle-minus-source IoU below which the recovered share is not reported.
 MIN_GAP = 0.01
@@ -35,15 +46,18 @@ def method_name(experiment: str, kind: str, fraction: float | None) -> str:
 
 
 def make_rows(evaluations: Sequence[tuple[Mapping[str, Any], Mapping[str, Any]]], rig_order: Sequence[str]) -> list[ResultRow]:
-    """Rows from ``(stage.info, metrics)`` pairs, ordered by experiment then rig.
+    """Per-seed rows from ``(stage.info, metrics)`` pairs, ordered by rig (then as given).
 
-    ``info`` has ``experiment, kind, rig, deltas`` (code units) and ``fraction``; ``metrics`` has
-    ``iou`` and ``iou_per_class``.
+    ``info`` has ``experiment, kind, rig, deltas`` (code units), ``fraction``, ``seed`` and
+    ``split`` (``test`` or ``val``); ``metrics`` has ``iou`` and ``iou_per_class``.
     """
     rows = []
     for info, metrics in evaluations:
         deltas = deltas_to_recipe(info.get("deltas") or {})
         row: ResultRow = {
+            "row": "seed",
+            "seed": int(info.get("seed", 0)),
+            "split": info.get("split", "test"),
             "experiment": info["experiment"],
             "kind": info["kind"],
             "method": method_name(info["experiment"], info["kind"], info.get("fraction")),
@@ -60,21 +74,157 @@ def make_rows(evaluations: Sequence[tuple[Mapping[str, Any], Mapping[str, Any]]]
         row["frames"] = int(metrics.get("frames", 0))
         rows.append(row)
     order = {r: i for i, r in enumerate(rig_order)}
-    rows.sort(key=lambda r: order.get(r["rig"], len(order)))
+    rows.sort(key=lambda r: (order.get(r["rig"], len(order)), r["seed"]))
     return add_gap(rows)
 
 
 def add_gap(rows: list[ResultRow]) -> list[ResultRow]:
-    """Fill ``gap_recovered`` in place (and return ``rows``)."""
-    source = {r["rig"]: r["iou"] for r in rows if r["kind"] == "source"}
-    oracle = {r["rig"]: r["iou"] for r in rows if r["kind"] == "oracle"}
+    """Fill ``gap_recovered`` in place from the source and oracle rows of the same rig and seed."""
+    def cell(r: ResultRow) -> tuple:
+        return r["rig"], r.get("seed"), r.get("split", "test")
+
+    source = {cell(r): r["iou"] for r in rows if r["kind"] == "source"}
+    oracle = {cell(r): r["iou"] for r in rows if r["kind"] == "oracle"}
     for r in rows:
-        s, o = source.get(r["rig"]), oracle.get(r["rig"])
+        s, o = source.get(cell(r)), oracle.get(cell(r))
         if s is None or o is None or (o - s) < MIN_GAP:
             r["gap_recovered"] = None
         else:
             r["gap_recovered"] = (r["iou"] - s) / (o - s)
     return rows
+
+
+#: The method-name suffix of an NVS experiment at the fraction picked per target on the validation split.
+VAL_BEST = "val"
+
+
+def select_fractions(rows: Sequence[ResultRow]) -> dict[tuple[str, str], float]:
+    """``{(experiment, rig): fraction}``: per NVS experiment and rig, the fraction whose model has
+    the best mean IoU over seeds on the validation split (ties: the smaller fraction).
+
+    Only ``split == "val"`` rows are read: the test split never chooses anything.
+    """
+    scores: dict[tuple[str, str], dict[float, list[float]]] = {}
+    for r in rows:
+        if r.get("split") == "val" and r["kind"] == "nvs" and r.get("fraction") is not None:
+            scores.setdefault((r["experiment"], r["rig"]), {}).setdefault(float(r["fraction"]), []).append(r["iou"])
+    choice = {}
+    for cell, by_fraction in scores.items():
+        if len(by_fraction) > 1:
+            choice[cell] = max(sorted(by_fraction), key=lambda f: math.fsum(by_fraction[f]) / len(by_fraction[f]))
+    return choice
+
+
+def with_val_choice(rows: Sequence[ResultRow], choice: Mapping[tuple[str, str], float]) -> list[ResultRow]:
+    """``rows`` plus, per NVS experiment with a validation choice, its test rows at the chosen
+    fraction per rig, renamed ``<experiment>@val`` (one per seed, values unchanged)."""
+    out = list(rows)
+    for r in rows:
+        picked = choice.get((r["experiment"], r["rig"]))
+        if r.get("split", "test") == "test" and picked is not None and r.get("fraction") == picked:
+            out.append({**r, "method": f"{r['experiment']}@{VAL_BEST}"})
+    return out
+
+
+def _cells(rows: Sequence[ResultRow]) -> dict[tuple[str, str], list[ResultRow]]:
+    cells: dict[tuple[str, str], list[ResultRow]] = {}
+    for r in rows:
+        if r.get("split", "test") == "test":
+            cells.setdefault((r["method"], r["rig"]), []).append(r)
+    return cells
+
+
+def summarize_rows(rows: Sequence[ResultRow]) -> list[ResultRow]:
+    """One summary row per (method, rig) of the test split: mean IoU and per-seed gap over seeds,
+    with ``*_std``, ``*_ci_low``, ``*_ci_high`` (95% t-interval), ``n`` and the ``seeds``.
+
+    ``gap_recovered`` is summarised only when every seed of the cell has one.
+    """
+    out = []
+    for (method, rig), cell in _cells(rows).items():
+        first = cell[0]
+        row: ResultRow = {"row": "summary", "seed": None, "split": "test"}
+        row.update({k: first[k] for k in ("experiment", "kind", "method", "fraction", "rig", *DELTA_NAMES)})
+        row["n"] = len(cell)
+        row["seeds"] = " ".join(str(r["seed"]) for r in sorted(cell, key=lambda r: r["seed"]))
+        _put(row, "iou", summarize([r["iou"] for r in cell]))
+        for key in first:
+            if key.startswith("iou/"):
+                row[key] = summarize([r.get(key) for r in cell])["mean"]
+        row["frames"] = first.get("frames")
+        gaps = [r.get("gap_recovered") for r in cell]
+        _put(row, "gap_recovered", summarize(gaps) if all(g is not None for g in gaps) else summarize([]))
+        out.append(row)
+    return out
+
+
+def _put(row: ResultRow, name: str, s: Mapping[str, Any]) -> None:
+    row[name] = s["mean"]
+    row[f"{name}_std"] = s["std"]
+    row[f"{name}_ci_low"] = s["ci_low"]
+    row[f"{name}_ci_high"] = s["ci_high"]
+
+
+def _half(row: ResultRow, name: str) -> float | None:
+    lo, hi = row.get(f"{name}_ci_low"), row.get(f"{name}_ci_high")
+    return None if lo is None or hi is None else (hi - lo) / 2
+
+
+def mean_gaps(rows: Sequence[ResultRow], targets: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Per method: the gap recovered averaged over ``targets``, computed per seed, then summarised.
+
+    A seed counts for a method when the method has a gap on every target where the source and
+    oracle gap is defined for that seed (the same targets for every method of that seed).
+    Returns ``{method: {"per_seed": {seed: mean}, "targets": k, **summarize(...)}}``.
+    """
+    by: dict[str, dict[int, dict[str, float | None]]] = {}
+    for r in rows:
+        if r.get("split", "test") == "test" and r["rig"] in targets and r["kind"] not in ("source", "oracle"):
+            by.setdefault(r["method"], {}).setdefault(r["seed"], {})[r["rig"]] = r.get("gap_recovered")
+    defined: dict[int, set[str]] = {}
+    for r in rows:  # targets with a defined gap per seed, from the source rows (gap 0 there)
+        if r["kind"] == "source" and r.get("split", "test") == "test" and r["rig"] in targets and r.get("gap_recovered") is not None:
+            defined.setdefault(r["seed"], set()).add(r["rig"])
+    out = {}
+    for method, seeds in by.items():
+        per_seed = {}
+        for seed, gaps in seeds.items():
+            need = defined.get(seed, set())
+            if need and all(gaps.get(t) is not None for t in need):
+                per_seed[seed] = math.fsum(gaps[t] for t in need) / len(need)
+        if per_seed:
+            k = len(defined[next(iter(per_seed))])
+            out[method] = {"per_seed": per_seed, "targets": k, **summarize(list(per_seed.values()))}
+    return out
+
+
+def compare_methods(rows: Sequence[ResultRow], pairs: Sequence[tuple[str, str]]) -> list[dict[str, Any]]:
+    """Paired tests of IoU between two methods on each rig both were evaluated on, over the seeds
+    both have there (:func:`vrkit.report.stats.paired_test`)."""
+    cells = _cells(rows)
+    rigs = list(dict.fromkeys(rig for _, rig in cells))
+    out = []
+    for a, b in pairs:
+        for rig in rigs:
+            ra = {r["seed"]: r["iou"] for r in cells.get((a, rig), [])}
+            rb = {r["seed"]: r["iou"] for r in cells.get((b, rig), [])}
+            seeds = sorted(set(ra) & set(rb))
+            if not seeds:
+                continue
+            test = paired_test([ra[s] for s in seeds], [rb[s] for s in seeds])
+            out.append({"rig": rig, "a": a, "b": b, "seeds": seeds, **test})
+    return out
+
+
+def plus_minus(mean: float | None, half: float | None, digits: int = 3, percent: bool = False) -> str:
+    """``0.306 ± 0.021`` (or ``72% ± 9%``); just the mean when there is no interval."""
+    if mean is None:
+        return ""
+    if percent:
+        text = f"{100 * mean:.0f}%"
+        return text if half is None else f"{text} ± {100 * half:.0f}%"
+    text = f"{mean:.{digits}f}"
+    return text if half is None else f"{text} ± {half:.{digits}f}"
 
 
 def _columns(rows: Sequence[ResultRow]) -> list[str]:
@@ -101,20 +251,26 @@ def rows_to_json(rows: Sequence[ResultRow], meta: Mapping[str, Any]) -> str:
     return json.dumps({**meta, "results": clean}, indent=2)
 
 
-def markdown_table(rows: Sequence[ResultRow], rig_order: Sequence[str], rig_titles: Mapping[str, str] | None = None) -> str:
-    """A Table-1-style table: one line per method, one column per rig; ``IoU (gap%)`` cells."""
+_KIND_ORDER = {"source": 0, "source_star": 1, "extrinsic_aug": 2, "nvs": 3, "oracle": 4}
+
+
+def markdown_table(rows: Sequence[ResultRow], rig_order: Sequence[str], rig_titles: Mapping[str, str] | None = None,
+                   mean_gap: Mapping[str, Mapping[str, Any]] | None = None) -> str:
+    """A Table-1-style table of summary rows (or per-seed rows of one seed): one line per method,
+    one column per rig; ``IoU ± half-width (gap% ± half-width)`` cells, the interval where there
+    are several seeds. ``mean_gap`` (from :func:`mean_gaps`) adds a last column."""
+    rows = [r for r in rows if r.get("split", "test") == "test"]
     rigs = [r for r in rig_order if any(row["rig"] == r for row in rows)]
     methods: list[str] = []
     for row in rows:
         if row["method"] not in methods:
             methods.append(row["method"])
-    kind_order = {"source": 0, "source_star": 1, "extrinsic_aug": 2, "nvs": 3, "oracle": 4}
     kind_of = {row["method"]: row["kind"] for row in rows}
-    methods.sort(key=lambda m: kind_order.get(kind_of[m], 9))
+    methods.sort(key=lambda m: _KIND_ORDER.get(kind_of[m], 9))
     cell = {(row["method"], row["rig"]): row for row in rows}
     titles = rig_titles or {}
-    head = "| method | " + " | ".join(titles.get(r, r) for r in rigs) + " |"
-    lines = [head, "|" + "---|" * (len(rigs) + 1)]
+    head = "| method | " + " | ".join(titles.get(r, r) for r in rigs) + " |" + (" mean gap |" if mean_gap else "")
+    lines = [head, "|" + "---|" * (len(rigs) + 1 + bool(mean_gap))]
     for m in methods:
         parts = []
         for r in rigs:
@@ -122,8 +278,13 @@ def markdown_table(rows: Sequence[ResultRow], rig_order: Sequence[str], rig_titl
             if row is None:
                 parts.append("")
                 continue
+            text = plus_minus(row["iou"], _half(row, "iou"))
             gap = row.get("gap_recovered")
-            extra = f" ({100 * gap:.0f}%)" if gap is not None and row["kind"] not in ("source", "oracle") else ""
-            parts.append(f"{row['iou']:.3f}{extra}")
+            if gap is not None and row["kind"] not in ("source", "oracle"):
+                text += f" ({plus_minus(gap, _half(row, 'gap_recovered'), percent=True)})"
+            parts.append(text)
+        if mean_gap:
+            g = mean_gap.get(m)
+            parts.append("" if g is None or kind_of[m] in ("source", "oracle") else plus_minus(g["mean"], g["half_width"], percent=True))
         lines.append(f"| {m} | " + " | ".join(parts) + " |")
     return "\n".join(lines)

@@ -60,6 +60,11 @@ class StageContext:
     #: data set (nuScenes tables, a benchmark tree), which no stage should repeat.
     adapters: dict[str, Any] = field(default_factory=dict)
 
+    @property
+    def seed(self) -> int:
+        """This stage's seed (one of ``recipe.seeds``; stages that draw nothing take the first)."""
+        return int(self.stage.inputs.get("seed", self.recipe.seed))
+
     def dep(self, kind: str, index: int = 0) -> Path:
         """The folder of the ``index``-th dependency of ``kind``."""
         found = [p for d, p in self.deps.items() if d.split("/", 1)[0] == kind]
@@ -157,6 +162,10 @@ def run_fit(ctx: StageContext) -> dict[str, Any]:
     frames = source_train_frames(ctx)
     if len(frames) == 0:
         raise DataError(f"synthesizer {name!r} needs fitting but the source training split has no frames")
+    import lightning as L
+
+    # Initialisation and batch order follow the stage's seed, whatever ran before in this process.
+    L.seed_everything(ctx.seed, workers=True, verbose=False)
     synth = ref.create()
     synth.fit(frames, trainer=dict(ctx.recipe.trainer))
     torch.save(synth.state_dict(), ctx.out / SYNTH_FILE)
@@ -200,7 +209,8 @@ def run_transform(ctx: StageContext) -> dict[str, Any]:
                         f"set has {len(data['images'])}; its data changed under the same options")
     labels = list(info["targets"])
     rigs = [_target_rig(ctx, t) for t in labels]
-    chosen, which = transform_choice(len(source), float(info["fraction"]), len(rigs), r.seed)
+    chosen, which = transform_choice(len(source), float(info["fraction"]), len(rigs), ctx.seed)
+    torch.manual_seed(ctx.seed)  # for synthesizers that sample
     total = len(chosen)
 
     def frames():
@@ -295,7 +305,7 @@ def _datasets(ctx: StageContext, spec, sets: list[tuple[dict, list[int] | None]]
             if extrinsic_bounds is not None:
                 deg = {k: [math.degrees(v) for v in extrinsic_bounds.get(k, (0.0, 0.0))] for k in ("yaw", "pitch", "roll")}
                 ext = ExtrinsicAugmentation(yaw_deg=tuple(deg["yaw"]), pitch_deg=tuple(deg["pitch"]), roll_deg=tuple(deg["roll"]))
-            parts.append(BEVFrameDataset(PreparedFrames(data, idx), ctx.recipe.grid, size, aug, ext, seed=ctx.recipe.seed))
+            parts.append(BEVFrameDataset(PreparedFrames(data, idx), ctx.recipe.grid, size, aug, ext, seed=ctx.seed))
     if not parts:
         raise DataError(f"stage {ctx.stage.id}: no training frames")
     return parts[0] if len(parts) == 1 else ConcatDataset(parts)
@@ -313,7 +323,7 @@ def run_train(ctx: StageContext) -> dict[str, Any]:
     r, inputs = ctx.recipe, ctx.stage.inputs
     spec, _ = _train_spec(ctx)
     mode = inputs.get("mode", "source")
-    L.seed_everything(r.seed, workers=True, verbose=False)
+    L.seed_everything(ctx.seed, workers=True, verbose=False)
     model = build_model(r)
     if r.checkpoint is not None:
         from vrkit.training import load_weights
@@ -340,7 +350,7 @@ def run_train(ctx: StageContext) -> dict[str, Any]:
 
     task = BEVTask(model, loss=spec.loss, pos_weight=spec.pos_weight, optimizer=spec.optimizer, lr=spec.lr, weight_decay=spec.weight_decay,
                    schedule=spec.schedule, min_visibility=r.min_visibility or None, eval_names=[], val_names=[])
-    generator = torch.Generator().manual_seed(r.seed)
+    generator = torch.Generator().manual_seed(ctx.seed)
     loader = DataLoader(dataset, batch_size=spec.batch_size, shuffle=True, num_workers=spec.num_workers,
                         persistent_workers=spec.num_workers > 0, drop_last=len(dataset) > spec.batch_size,
                         generator=generator)

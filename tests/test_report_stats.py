@@ -1,0 +1,128 @@
+"""Statistics over seeds with known answers: t quantiles, intervals, the paired test, per-seed gap
+shares, the fraction picked on the validation split, and how the tables print them."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from vrkit.report import default_pairs, plot_series
+from vrkit.report.stats import paired_test, summarize, t_cdf, t_quantile
+from vrkit.report.tables import (
+    compare_methods,
+    make_rows,
+    markdown_table,
+    mean_gaps,
+    select_fractions,
+    summarize_rows,
+    with_val_choice,
+)
+
+
+@pytest.mark.parametrize("df, q", [(1, 12.706205), (2, 4.302653), (4, 2.776445), (10, 2.228139), (30, 2.042272)])
+def test_t_quantiles_match_the_tables(df, q):
+    assert t_quantile(0.975, df) == pytest.approx(q, abs=1e-5)
+
+
+def test_t_cdf_matches_the_closed_form_for_two_degrees_of_freedom():
+    for t in (-3.0, -0.4, 0.0, 1.1, 7.5):
+        assert t_cdf(t, 2) == pytest.approx(0.5 + t / (2 * math.sqrt(2 + t * t)), abs=1e-12)
+
+
+def test_summary_of_three_seeds():
+    s = summarize([0.30, 0.32, 0.34])
+    assert s["n"] == 3 and s["mean"] == pytest.approx(0.32) and s["std"] == pytest.approx(0.02)
+    half = 4.302653 * 0.02 / math.sqrt(3)
+    assert s["half_width"] == pytest.approx(half, rel=1e-6)
+    assert (s["ci_low"], s["ci_high"]) == pytest.approx((0.32 - half, 0.32 + half), rel=1e-6)
+
+
+def test_one_seed_has_a_mean_and_no_interval():
+    s = summarize([0.5])
+    assert s["mean"] == 0.5 and s["std"] is None and s["ci_low"] is None
+    assert summarize([])["mean"] is None
+
+
+def test_paired_test_verdicts():
+    # differences 0.10, 0.05, 0.02: mean 0.0567, sd 0.0404, t = 2.43 with 2 df -> p = 1 - t / sqrt(2 + t^2)
+    weak = paired_test([0.30, 0.35, 0.33], [0.20, 0.30, 0.31])
+    t = weak["t"]
+    assert t == pytest.approx(0.17 / 3 / (math.sqrt(((0.10 - 0.17 / 3) ** 2 + (0.05 - 0.17 / 3) ** 2 + (0.02 - 0.17 / 3) ** 2) / 2) / math.sqrt(3)))
+    assert weak["p"] == pytest.approx(1 - t / math.sqrt(2 + t * t), abs=1e-9) and not weak["significant"]
+    # differences 0.10, 0.11, 0.09: t = 17.3, p = 0.0033
+    strong = paired_test([0.40, 0.41, 0.39], [0.30, 0.30, 0.30])
+    assert strong["p"] == pytest.approx(0.00332, abs=2e-5) and strong["significant"]
+    assert strong["ci_low"] > 0
+    # the same difference on every seed: no spread, significant; none at all: not
+    assert paired_test([0.4, 0.5], [0.3, 0.4])["significant"]
+    assert not paired_test([0.4, 0.5], [0.4, 0.5])["significant"]
+    # one pair concludes nothing
+    assert paired_test([0.9], [0.1])["p"] is None and not paired_test([0.9], [0.1])["significant"]
+    with pytest.raises(ValueError):
+        paired_test([0.1, 0.2], [0.1])
+
+
+def _info(exp, kind, rig, seed, fraction=None, split="test"):
+    return {"experiment": exp, "kind": kind, "rig": rig, "deltas": {}, "fraction": fraction, "seed": seed, "split": split}
+
+
+def _study():
+    """Three seeds, one target: source, oracle and an NVS experiment with fractions 0.25 and 1.0."""
+    evals = []
+    source = {0: 0.10, 1: 0.20, 2: 0.15}
+    oracle = {0: 0.30, 1: 0.30, 2: 0.35}
+    nvs = {0.25: {0: 0.20, 1: 0.25, 2: 0.25}, 1.0: {0: 0.28, 1: 0.27, 2: 0.33}}
+    val = {0.25: 0.40, 1.0: 0.30}  # the validation split prefers 0.25, the test split 1.0
+    for seed in (0, 1, 2):
+        evals.append((_info("source", "source", "t", seed), {"iou": source[seed]}))
+        evals.append((_info("oracle", "oracle", "t", seed), {"iou": oracle[seed]}))
+        for f in (0.25, 1.0):
+            evals.append((_info("nvs", "nvs", "t", seed, f), {"iou": nvs[f][seed]}))
+            evals.append((_info("nvs", "nvs", "t", seed, f, "val"), {"iou": val[f] + 0.01 * seed}))
+    return make_rows(evals, ["source", "t"]), source, oracle, nvs
+
+
+def test_gap_is_computed_per_seed_then_summarised():
+    rows, source, oracle, nvs = _study()
+    summary = {(r["method"], r["rig"]): r for r in summarize_rows(rows)}
+    per_seed = [(nvs[1.0][s] - source[s]) / (oracle[s] - source[s]) for s in (0, 1, 2)]
+    cell = summary[("nvs@1", "t")]
+    assert cell["gap_recovered"] == pytest.approx(sum(per_seed) / 3)
+    ratio_of_means = (sum(nvs[1.0].values()) - sum(source.values())) / (sum(oracle.values()) - sum(source.values()))
+    assert cell["gap_recovered"] != pytest.approx(ratio_of_means)
+    assert cell["n"] == 3 and cell["seeds"] == "0 1 2"
+    assert cell["iou_ci_low"] < cell["iou"] < cell["iou_ci_high"]
+    gaps = mean_gaps(rows, ["t"])
+    assert gaps["nvs@1"]["mean"] == pytest.approx(sum(per_seed) / 3) and gaps["nvs@1"]["targets"] == 1
+
+
+def test_the_fraction_is_picked_on_the_validation_split_never_on_test():
+    rows, *_ = _study()
+    choice = select_fractions(rows)
+    assert choice == {("nvs", "t"): 0.25}  # test IoU would have picked 1.0
+    full = with_val_choice(rows, choice)
+    picked = sorted(r["iou"] for r in full if r["method"] == "nvs@val")
+    assert picked == sorted([0.20, 0.25, 0.25])
+    assert all(r["split"] == "test" for r in full if r["method"] == "nvs@val")
+
+
+def test_comparisons_pair_seeds_and_the_table_prints_intervals():
+    rows, *_ = _study()
+    summary = summarize_rows(rows)
+    tests = {(c["a"], c["b"], c["rig"]): c for c in compare_methods(rows, [("nvs@1", "source"), ("nvs@1", "nvs@0.25")])}
+    c = tests[("nvs@1", "source", "t")]
+    assert c["n"] == 3 and c["mean_diff"] == pytest.approx((0.18 + 0.07 + 0.18) / 3)
+    # differences 0.18, 0.07, 0.18: t = 3.91, p = 0.060, so not significant at 5% with three seeds
+    assert c["p"] == pytest.approx(1 - c["t"] / math.sqrt(2 + c["t"] ** 2)) and 0.05 < c["p"] < 0.07
+    assert not c["significant"]
+    assert ("source", "nvs@1") in {(b, a) for a, b in default_pairs(summary)}
+    table = markdown_table(summary, ["source", "t"], mean_gap=mean_gaps(rows, ["t"]))
+    s = summarize([0.10, 0.20, 0.15])
+    assert f"| source | {s['mean']:.3f} ± {s['half_width']:.3f} |" in table
+    assert table.splitlines()[0].endswith("| mean gap |")
+    # plot points carry the interval's half-width as an error bar
+    series = plot_series([{**r, "yaw": 0, "pitch": 2.0 if r["rig"] == "t" else 0, "roll": 0, "height": 0, "depth": 0,
+                           "lateral": 0} for r in summary], "pitch")
+    x, y, half = next(p for p in series["source"] if p[0] == 2.0)
+    assert y == pytest.approx(0.15) and half == pytest.approx(s["half_width"])
