@@ -9,12 +9,15 @@ data:
     seed: 0                  # the towns and traffic; data does not depend on the top-level seed
     # Many short scenes, not a few long ones: 10 Hz frames of one scene are near duplicates, and
     # LSS trained on 8 scenes of 40 frames memorised them (test IoU fell after 800 steps).
-    scenes: {train: 40, test: 12}
+    # val: held-out drives in the training towns, for choices the test towns must not make
+    # (the NVS fraction per target, step counts, learning rates); rendered only where asked for.
+    scenes: {train: 40, val: 8, test: 12}
     towns: {train: 4, test: 2}
     frames_per_scene: 8      # at 10 Hz: 320 training and 96 test frames per rig
     lidar: false             # BEV training never reads lidar, so it is not rendered
   train_split: train         # training towns
   test_split: test           # other towns, never seen in training
+  val_split: val             # training towns, other drives: picks the NVS fraction (paper_table1)
 
 rigs:
   # The nuScenes CAM_FRONT calibration, full frame shrunk to 176x96 (divisible by LSS's stride 8).

@@ -190,6 +190,39 @@ def test_adding_a_target_keeps_existing_keys(recipe_file):
                        "evaluate/nvs_learned_multi/source/0.5", "evaluate/nvs_learned_multi/pitch-4/0.5", "evaluate/nvs_learned_multi/pitch+4/0.5", "report"}
 
 
+def test_each_seed_gets_its_own_seeded_stages_and_keeps_its_keys(recipe_file):
+    single = plan_of(recipe_file, ["seeds=[3]"])
+    assert single.keys == plan_of(recipe_file).keys  # seeds: [seed] is the plain recipe
+    many = plan_of(recipe_file, ["seeds=[3, 5]"])
+    prepared = {s.id for s in single if s.kind == "prepare"}
+    assert {s.id for s in many if s.kind == "prepare"} == prepared  # data does not depend on the seed
+    for s in single:
+        if s.kind in ("prepare", "report"):
+            continue
+        # seed 3's stages are the same work, under ids that say the seed; seed 5 has its own
+        assert many[f"{s.id}/seed3"].key == s.key
+        assert many[f"{s.id}/seed5"].key != s.key
+        assert many[f"{s.id}/seed5"].info["seed"] == 5
+    assert len(many) == 2 * len(single) - len(prepared) - 1
+    # adding a third seed keeps the keys of the first two
+    three = plan_of(recipe_file, ["seeds=[3, 5, 7]"])
+    assert all(three[i].key == many[i].key for i in many.ids if i != "report")
+    with pytest.raises(ConfigError, match=r"seeds.*seed 5 is listed twice"):
+        plan_of(recipe_file, ["seeds=[5, 5]"])
+
+
+def test_a_validation_split_evaluates_each_fraction_of_an_nvs_model(recipe_file):
+    plan = plan_of(recipe_file, ["data.val_split=val"])
+    val = [s for s in plan if s.kind == "evaluate" and s.info["split"] == "val"]
+    # only nvs_homography has several fractions: its four models, each on its own target's val frames
+    assert sorted(s.id for s in val) == sorted(f"evaluate/nvs_homography/{t}/{f}/val" for t in ("pitch-4", "pitch+4") for f in ("0.5", "1"))
+    assert {s.deps[1] for s in val} == {"prepare/pitch-4/val", "prepare/pitch+4/val"}
+    assert plan["prepare/pitch-4/val"].info["split"] == "val"
+    # the test evaluations are unchanged by it
+    base = plan_of(recipe_file)
+    assert all(plan[s.id].key == s.key for s in base if s.kind != "report")
+
+
 def test_renaming_changes_ids_not_work(recipe_file):
     base = plan_of(recipe_file)
     renamed = plan_of(recipe_file, ["experiments[5].name=upper_bound"])
