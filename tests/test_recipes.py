@@ -95,7 +95,7 @@ def test_every_field_has_help_and_the_reference_lists_every_section():
         assert section in text
     assert "experiments[].fractions: a non-empty list, each item a number in (0, 1]; default [1.0]" in text
     assert "(nvs only)" in text and "include: a file name" in text
-    assert set(RECIPE.fields) == {"name", "seed", "data", "rigs", "grid", "model", "synthesizers", "experiments",
+    assert set(RECIPE.fields) == {"name", "seed", "seeds", "data", "rigs", "grid", "model", "synthesizers", "experiments",
                                   "train", "trainer", "outputs"}
 
 
