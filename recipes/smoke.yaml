@@ -7,7 +7,7 @@ name: smoke
 
 data:
   options:
-    scenes: {train: 1, test: 1}
+    scenes: {train: 1, val: 1, test: 1}
     frames_per_scene: 8
     blocks: 1
     lidar: false

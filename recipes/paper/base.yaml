@@ -11,7 +11,7 @@ include: ../base.yaml
 
 data:
   options:
-    scenes: {train: 50, test: 10}
+    scenes: {train: 50, val: 5, test: 10}   # val: held-out drives of the training towns
     frames_per_scene: 500
     blocks: 4
     image_size: [352, 128]
