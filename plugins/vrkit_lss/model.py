@@ -20,13 +20,32 @@ _MEAN = (0.485, 0.456, 0.406)
 _STD = (0.229, 0.224, 0.225)
 
 
+class Blur(nn.Module):
+    """A fixed binomial ``[1, 2, 1] x [1, 2, 1] / 16`` low-pass per channel, stride 1 (zero padding).
+
+    Put before a stride-2 layer it is Zhang's anti-aliased downsampling ("Making convolutional
+    networks shift-invariant again", ICML 2019): the kernel's response is zero at the Nyquist
+    frequency, so the period-2 content that subsampling would fold into the coarse map is removed
+    first. No parameters and no state-dict entries.
+    """
+
+    def __init__(self, channels: int):
+        super().__init__()
+        k = torch.tensor([1.0, 2.0, 1.0])
+        self.register_buffer("kernel", (torch.outer(k, k) / 16.0).expand(channels, 1, 3, 3).contiguous(), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return nn.functional.conv2d(x, self.kernel.to(x.dtype), padding=1, groups=x.shape[1])
+
+
 class BEVEncoder(nn.Module):
     """A small U-net on the pooled BEV features: two stride-2 residual stages and two ``UpBlock``s.
 
-    ``[B, cin, X, Y] -> [B, classes, X, Y]`` (LSS uses ResNet-18's first layers here).
+    ``[B, cin, X, Y] -> [B, classes, X, Y]`` (LSS uses ResNet-18's first layers here). With
+    ``antialias`` each stride-2 stage reads a blurred input (:class:`Blur`; same weights and keys).
     """
 
-    def __init__(self, cin: int, width: int, classes: int):
+    def __init__(self, cin: int, width: int, classes: int, antialias: bool = False):
         super().__init__()
         self.stem = ConvNormAct(cin, width)
         self.down1 = BasicBlock(width, 2 * width, 2)
@@ -34,18 +53,21 @@ class BEVEncoder(nn.Module):
         self.up1 = UpBlock(4 * width, 2 * width, 2 * width)
         self.up2 = UpBlock(2 * width, width, width)
         self.head = nn.Conv2d(width, classes, 1)
+        self.antialias = antialias
+        if antialias:
+            self.blur1, self.blur2 = Blur(width), Blur(2 * width)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x0 = self.stem(x)
-        x1 = self.down1(x0)
-        x2 = self.down2(x1)
+        x1 = self.down1(self.blur1(x0) if self.antialias else x0)
+        x2 = self.down2(self.blur2(x1) if self.antialias else x1)
         return self.head(self.up2(self.up1(x2, x1), x0))
 
 
 VARIANTS = ("compact", "reference")
 #: The published configuration (``dbound``, ``camC``, ``final_dim`` as W x H; ``zbound`` is z_range's default).
 REFERENCE = {"depth": (4.0, 45.0, 1.0), "channels": 64, "image_size": (352, 128)}
-_COMPACT_ONLY = ("backbone", "backbone_size", "backbone_weights", "stride", "bev_channels")
+_COMPACT_ONLY = ("backbone", "backbone_size", "backbone_weights", "stride", "bev_channels", "depth_spread", "bev_antialias")
 _REFERENCE_ONLY = ("pretrained", "image_size")
 
 
@@ -74,6 +96,17 @@ class LSSModel(BEVModel):
         bev_channels: (compact) width of the BEV encoder.
         z_range: height band of the pillars in metres (LSS's ``zbound``: -10, 10, one bin).
         pooling: ``"segment"`` (default) or ``"index_add"`` (see :mod:`vrkit_lss.pooling`).
+        depth_spread: (compact) sub-points each depth bin is splatted at, spread evenly over
+            the bin (``FrustumPooler``'s ``spread``; default 1, one point per bin as in the
+            official LSS). With bins coarser than the cells, 1 fills only every
+            ``step / resolution``-th row of cells ahead of a forward camera, in a phase set by
+            the camera's position; ``ceil(step / resolution)`` (2 for 1 m bins on 0.5 m cells)
+            fills every row, for about that factor in pooling time.
+        bev_antialias: (compact) blur before each stride-2 stage of the BEV encoder (default
+            true; see :class:`Blur`). Without it the encoder is translation-equivariant for
+            shifts of 4 cells only, and trained on the phase-locked splat above it lost 70-90 %
+            of its IoU when the camera moved 0.5, 1.0 or 1.5 m forward with correct extrinsics
+            (issue 14). Compact checkpoints trained before this option need ``false``.
         pretrained: (reference) ImageNet weights of the EfficientNet-B0 trunk: a local
             efficientnet-pytorch weights file, or ``true`` to download them (needs internet).
         image_size: (reference) ``[W, H]`` of the official ``frustum`` entry (``final_dim``,
@@ -145,12 +178,15 @@ class LSSModel(BEVModel):
         pooling: str = "segment",
         pretrained: bool | str | None = None,
         image_size: Sequence[int] | None = None,
+        depth_spread: int | None = None,
+        bev_antialias: bool | None = None,
     ):
         super().__init__(grid)
         if variant not in VARIANTS:
             raise ConfigError(f"unknown variant {variant!r}; expected one of {list(VARIANTS)}", key="model.options.variant")
         given = dict(backbone=backbone, backbone_size=backbone_size, backbone_weights=backbone_weights, stride=stride,
-                     bev_channels=bev_channels, pretrained=pretrained, image_size=image_size)
+                     bev_channels=bev_channels, pretrained=pretrained, image_size=image_size, depth_spread=depth_spread,
+                     bev_antialias=bev_antialias)
         foreign = _REFERENCE_ONLY if variant == "compact" else _COMPACT_ONLY
         for name in foreign:
             if given[name] is not None:
@@ -173,12 +209,19 @@ class LSSModel(BEVModel):
             self._build_reference(grid, depths, tuple(depth), channels, tuple(z_range), pooling, pretrained, image_size)
         else:
             self._build_compact(grid, depths, tuple(depth), channels, tuple(z_range), pooling, backbone or "resnet",
-                                backbone_size or "small", backbone_weights, 8 if stride is None else stride, 16 if bev_channels is None else bev_channels)
+                                backbone_size or "small", backbone_weights, 8 if stride is None else stride, 16 if bev_channels is None else bev_channels,
+                                depth_spread, bev_antialias)
 
-    def _build_compact(self, grid, depths, depth, channels, z_range, pooling, backbone, backbone_size, backbone_weights, stride, bev_channels) -> None:
+    def _build_compact(self, grid, depths, depth, channels, z_range, pooling, backbone, backbone_size, backbone_weights, stride, bev_channels, depth_spread=None, bev_antialias=None) -> None:
         if stride not in (4, 8, 16):
             raise ConfigError(f"stride must be 4, 8 or 16, got {stride}", key="model.stride")
-        self.options = dict(backbone=backbone, backbone_size=backbone_size, stride=stride, depth=depth, channels=channels, bev_channels=bev_channels, z_range=z_range, pooling=pooling)
+        depth_spread = 1 if depth_spread is None else depth_spread
+        bev_antialias = True if bev_antialias is None else bool(bev_antialias)
+        if int(depth_spread) != depth_spread or depth_spread < 1:
+            raise ConfigError(f"depth_spread must be a positive integer, got {depth_spread!r}", key="model.options.depth_spread")
+        depth_spread = int(depth_spread)
+        self.options = dict(backbone=backbone, backbone_size=backbone_size, stride=stride, depth=depth, channels=channels, bev_channels=bev_channels, z_range=z_range, pooling=pooling,
+                            depth_spread=depth_spread, bev_antialias=bev_antialias)
         self.image_stride = stride
         self.stride = stride
         self.backbone = build_backbone(backbone, size=backbone_size, max_stride=2 * stride, weights=backbone_weights)
@@ -186,8 +229,8 @@ class LSSModel(BEVModel):
         width = max(2 * channels, 32)
         self.up = UpBlock(coarse, fine, width)
         self.depthnet = nn.Conv2d(width, self.num_depths + channels, 1)
-        self.pooler = FrustumPooler(grid, depths, stride, z_range, method=pooling)
-        self.bev_encoder = BEVEncoder(channels, bev_channels, grid.shape[0])
+        self.pooler = FrustumPooler(grid, depths, stride, z_range, method=pooling, spread=depth_spread, step=depth[2])
+        self.bev_encoder = BEVEncoder(channels, bev_channels, grid.shape[0], antialias=bev_antialias)
 
     def _build_reference(self, grid, depths, depth, channels, z_range, pooling, pretrained, image_size) -> None:
         from vrkit_lss import reference as ref

@@ -9,6 +9,15 @@ then pools every batch without any sort: one row gather and one segment sum
 gather too. A single ``index_add_`` (:func:`splat`) gives the same result; it is kept as the
 plain reference and as ``method="index_add"``, but on CPUs its per-element scatter is several
 times slower than the segment sum (see ``benchmarks/bench_lss_pooling.py``).
+
+Depth bins coarser than the grid alias: a forward-looking camera puts every point of depth ``d``
+at ego ``x = t_x + d``, so 1 m bins on 0.5 m cells fill only every second row of cells, in a
+phase set by the camera's position, and a camera moved by an odd number of cells presents the
+BEV encoder with the other phase. ``spread`` (the compact LSS's ``depth_spread`` option; its
+default anti-aliased BEV encoder already copes with the gaps) splats each depth bin as a box over
+its whole interval ``[d - step / 2, d + step / 2)``:
+``spread`` evenly spaced sub-points each get ``1 / spread`` of the feature. The assignment stays
+a cached index, so pooling stays one gather and one segment sum, ``spread`` times longer.
 """
 
 from __future__ import annotations
@@ -112,6 +121,8 @@ class PoolingPlan:
         segment_of_point: ``[K]`` the occupied cell (0 .. U-1) of each of them.
         cell_batch, cell_index: ``[U]`` sample and flat cell ``i * Y + j`` of each occupied cell.
         rows, batch, cells: ``B * P``, ``B`` and ``X * Y``.
+        unique_rows: whether every row appears at most once in ``point_index`` (``spread`` 1);
+            otherwise the backward accumulates instead of copying.
     """
 
     point_index: torch.Tensor
@@ -122,13 +133,14 @@ class PoolingPlan:
     rows: int
     batch: int
     cells: int
+    unique_rows: bool = True
 
     @classmethod
-    def build(cls, point_index: torch.Tensor, batch_cell: torch.Tensor, rows: int, batch: int, cells: int) -> "PoolingPlan":
+    def build(cls, point_index: torch.Tensor, batch_cell: torch.Tensor, rows: int, batch: int, cells: int, unique_rows: bool = True) -> "PoolingPlan":
         """From rows and their flat ``sample * cells + cell`` indices, sorted by the latter."""
         occupied, counts = torch.unique_consecutive(batch_cell, return_counts=True)
         segment = torch.repeat_interleave(torch.arange(len(occupied), device=counts.device), counts)
-        return cls(point_index, counts, segment, occupied // cells, occupied % cells, rows, batch, cells)
+        return cls(point_index, counts, segment, occupied // cells, occupied % cells, rows, batch, cells, unique_rows)
 
 
 class _PillarSum(torch.autograd.Function):
@@ -152,7 +164,10 @@ class _PillarSum(torch.autograd.Function):
         if plan.counts.numel():
             per_cell = grad[plan.cell_batch, :, plan.cell_index]  # [U, C]
             per_point = per_cell.index_select(0, plan.segment_of_point)  # [K, C]
-            out.index_copy_(0, plan.point_index, per_point)  # rows are unique: a copy, not an add
+            if plan.unique_rows:
+                out.index_copy_(0, plan.point_index, per_point)  # rows are unique: a copy, not an add
+            else:
+                out.index_add_(0, plan.point_index, per_point)  # a spread row feeds several cells
         return out, None
 
 
@@ -172,6 +187,11 @@ class FrustumPooler:
         cache_size: calibrations remembered (least recently used are forgotten).
         method: ``"segment"`` (default: gather + segment sum) or ``"index_add"`` (one
             ``index_add_``); both give the same sums.
+        spread: sub-points per depth bin (default 1: each bin is one point at its depth). With
+            ``spread = m`` bin ``d`` is splatted at ``d + step * ((s + 0.5) / m - 0.5)``,
+            ``s < m``, each sub-point carrying ``1 / m`` of the feature: a box filter over the
+            bin, the anti-aliasing needed when ``step`` exceeds the cell size (module docstring).
+        step: the bin width for ``spread`` (default: the spacing of ``depths``).
 
     Shapes:
         - features: ``[B, N, D, h, w, C]``
@@ -184,11 +204,18 @@ class FrustumPooler:
     must not depend on the features' precision or device.
     """
 
-    def __init__(self, grid: BEVGrid, depths: torch.Tensor, stride: int, z_range: tuple[float, float] = (-10.0, 10.0), cache_size: int = 256, method: str = "segment"):
+    def __init__(self, grid: BEVGrid, depths: torch.Tensor, stride: int, z_range: tuple[float, float] = (-10.0, 10.0), cache_size: int = 256,
+                 method: str = "segment", spread: int = 1, step: float | None = None):
         if method not in ("segment", "index_add"):
             raise ConfigError(f"pooling method must be 'segment' or 'index_add', got {method!r}", key="model.pooling")
+        if int(spread) != spread or spread < 1:
+            raise ConfigError(f"spread must be a positive integer, got {spread!r}", key="model.options.spread")
         self.grid, self.stride, self.z_range = grid, int(stride), (float(z_range[0]), float(z_range[1]))
         self.depths = depths.to(torch.float64)
+        self.spread = int(spread)
+        if step is None:
+            step = float(self.depths[1] - self.depths[0]) if len(self.depths) > 1 else 0.0
+        self.step = float(step)
         self.cache_size, self.method = cache_size, method
         self._cache: OrderedDict[tuple, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
         self._plans: OrderedDict[tuple, PoolingPlan] = OrderedDict()
@@ -224,8 +251,17 @@ class FrustumPooler:
         subclass replaces this to reproduce another code's geometry (see ``vrkit_lss.reference``).
         """
         K, E = intrinsics.to(torch.float64), extrinsics.to(torch.float64)
-        points = frustum_points(K, E, image_size, self.stride, self.depths).reshape(-1, 3)
-        return cell_assignment(points, self.grid, self.z_range)
+        m = self.spread
+        if m == 1:
+            points = frustum_points(K, E, image_size, self.stride, self.depths).reshape(-1, 3)
+            return cell_assignment(points, self.grid, self.z_range)
+        offsets = self.step * ((torch.arange(m, dtype=torch.float64) + 0.5) / m - 0.5)
+        sub = (self.depths[:, None] + offsets).reshape(-1)  # [D * m], bin-major
+        points = frustum_points(K, E, image_size, self.stride, sub)  # [N, D * m, h, w, 3]
+        hw = points.shape[-3] * points.shape[-2]
+        sub_index, cell_index = cell_assignment(points.reshape(-1, 3), self.grid, self.z_range)
+        # sub-point ((n * D + k) * m + s) * hw + q is a copy of feature row (n * D + k) * hw + q
+        return torch.div(sub_index, m * hw, rounding_mode="floor") * hw + sub_index % hw, cell_index
 
     @staticmethod
     def _key(K: torch.Tensor, E: torch.Tensor, image_size: tuple[int, int], device: torch.device) -> tuple:
@@ -243,7 +279,7 @@ class FrustumPooler:
             return plan
         src, dst = self.batch_index(intrinsics, extrinsics, image_size, points_per_sample)
         _, nx, ny = self.grid.shape
-        plan = PoolingPlan.build(src, dst, intrinsics.shape[0] * points_per_sample, intrinsics.shape[0], nx * ny)
+        plan = PoolingPlan.build(src, dst, intrinsics.shape[0] * points_per_sample, intrinsics.shape[0], nx * ny, unique_rows=self.spread == 1)
         self._plans[key] = plan
         if len(self._plans) > 8:  # batch plans are large; a handful covers a fixed rig and its augmentations' repeats
             self._plans.popitem(last=False)
@@ -265,6 +301,8 @@ class FrustumPooler:
         if self.method == "index_add":
             src, dst = self.batch_index(intrinsics, extrinsics, image_size, n * d * h * w)
             pooled = splat(features.reshape(-1, c), src, dst, b * nx * ny)
-            return pooled.reshape(b, nx, ny, c).permute(0, 3, 1, 2)
-        plan = self.plan(intrinsics, extrinsics, image_size, n * d * h * w)
-        return pillar_sum(features.reshape(-1, c), plan).reshape(b, c, nx, ny)
+            pooled = pooled.reshape(b, nx, ny, c).permute(0, 3, 1, 2)
+        else:
+            plan = self.plan(intrinsics, extrinsics, image_size, n * d * h * w)
+            pooled = pillar_sum(features.reshape(-1, c), plan).reshape(b, c, nx, ny)
+        return pooled if self.spread == 1 else pooled * (1.0 / self.spread)
