@@ -13,7 +13,7 @@ from vrkit.rig import preset
 def main(monkeypatch):
     # Only the rig command: other sub-commands are written in parallel and may not import yet.
     assert "rig" in cli.COMMANDS
-    monkeypatch.setattr(cli, "COMMANDS", ("rig",))
+    monkeypatch.setattr(cli, "COMMANDS", {"rig": "rig"})
     return cli.main
 
 

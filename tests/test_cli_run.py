@@ -148,5 +148,5 @@ def test_console_script_path_has_no_traceback(tmp_path):
                           capture_output=True, text=True, cwd=REPO)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [f"vrkit: error: {path}: gird: unknown key 'gird'; did you mean 'grid'? "
-                                                "expected one of: name, seed, data, rigs, grid, model, synthesizers, "
+                                                "expected one of: name, seed, seeds, data, rigs, grid, model, synthesizers, "
                                                 "experiments, train, trainer, outputs"]

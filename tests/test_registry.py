@@ -394,3 +394,15 @@ def test_distribution_without_a_name_does_not_break_discovery(tmp_path):
     reg = Registry.from_paths([tmp_path], disabled=())
     assert [(i.name, i.distribution) for i in reg.entries()] == [("x", "<unknown>")]
     assert reg.get("bev_models", "x") is BoringBEVModel
+
+
+@pytest.mark.parametrize("args", [["plugins"], ["plugins", "--json"]])
+def test_listing_plugins_imports_no_torch(args):
+    # Listing reads entry-point metadata only; importing torch alone takes seconds (issue 15).
+    import subprocess
+
+    code = ("import sys; from vrkit.cli.main import main; rc = main(%r); "
+            "sys.exit(rc or (3 if 'torch' in sys.modules else 0))" % (args,))
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr or "vrkit plugins imported torch"
+    assert "lss" in done.stdout

@@ -9,23 +9,35 @@ from typing import Sequence
 
 from vrkit.errors import VrkitError
 
-# Sub-command modules in vrkit.cli; each defines add_parser(subparsers) and run(args) -> int.
-COMMANDS = ("rig", "plugins", "run", "render", "export", "nvs_eval")
+# Sub-command -> its module in vrkit.cli; each defines add_parser(subparsers) and run(args) -> int.
+COMMANDS = {"rig": "rig", "plugins": "plugins", "run": "run", "render": "render", "export": "export", "nvs-eval": "nvs_eval"}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; given ``argv`` naming a known sub-command, only that sub-command's module is
+    imported. Several import torch, which alone takes seconds: ``vrkit plugins`` must not wait for it."""
     parser = argparse.ArgumentParser(prog="vrkit", description="Viewpoint robustness for BEV segmentation.")
     parser.add_argument("--version", action="version", version=f"vrkit {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in COMMANDS:
-        module = importlib.import_module(f"vrkit.cli.{name}")
+    chosen = _command(argv)
+    for name, module_name in COMMANDS.items():
+        if chosen is not None and name != chosen:
+            continue
+        module = importlib.import_module(f"vrkit.cli.{module_name}")
         module.add_parser(sub).set_defaults(_run=module.run)
     return parser
 
 
+def _command(argv: Sequence[str] | None) -> str | None:
+    """The sub-command ``argv`` names when it is a known one (the top level takes no valued options)."""
+    words = list(sys.argv[1:] if argv is None else argv)
+    first = next((w for w in words if not w.startswith("-")), None)
+    return first if first in COMMANDS else None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``vrkit`` console script. User errors print one line and exit 2."""
-    parser = build_parser()
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     try:
         return int(args._run(args) or 0)
