@@ -29,8 +29,11 @@ model:
 train:
   batch_size: 8
   max_steps: 700
-  lr: 3.0e-3                 # LSS from scratch: 1e-3 with cosine decay learned nothing in 450 steps,
-  schedule: onecycle         # 3e-3 one-cycle reached IoU 0.43 in 1000 (benchmarks/bench_bev_training.py)
+  # Chosen on the validation split (held-out drives of the training towns), never on test data:
+  # benchmarks/choose_on_val.py, source model, seed 0, one-cycle. Validation IoU at 700 steps:
+  # lr 1e-3 0.123, 3e-3 0.274, 1e-2 0.133; at lr 3e-3: 350 steps 0.000, 700 0.274, 1000 0.220.
+  lr: 3.0e-3
+  schedule: onecycle
 
 synthesizers:
   homography: {name: homography, options: {}}   # plugins/vrkit_homography: exact for rotations
