@@ -125,8 +125,11 @@ def _bev_examples(recipe: Recipe, found: dict[str, Any], limit: int) -> dict[str
     from vrkit.training.task import counted_cells
 
     by_rig: dict[str, list] = {}
+    first_seed = recipe.seeds[0]
     for stage, folder, metrics, prep in found["evaluate"]:
-        by_rig.setdefault(stage.info["rig"], []).append((stage, folder, prep))
+        # one picture per method: the first seed's model on the test frames
+        if stage.info.get("split", "test") == "test" and stage.info.get("seed", first_seed) == first_seed:
+            by_rig.setdefault(stage.info["rig"], []).append((stage, folder, prep))
     pictures: dict[str, bytes] = {}
     for rig, evals in by_rig.items():
         prep = evals[0][2]
