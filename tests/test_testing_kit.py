@@ -49,8 +49,9 @@ def test_parametrize_ids_are_readable():
     mark = parametrize_with_checks([BoringBEVModel])
     assert mark.args[0] == "plugin, check"
     ids = [p.id for p in mark.args[1]]
-    assert ids[0] == "BoringBEVModel-check_output_shape" and "BoringBEVModel-check_gradient_flow" in ids
-    assert len(ids) == len(checks_for(BoringBEVModel)) == len(set(ids))
+    assert ids[:2] == ["BoringBEVModel-check_builds", "BoringBEVModel-check_output_shape"]
+    assert "BoringBEVModel-check_gradient_flow" in ids
+    assert len(ids) == len(checks_for(BoringBEVModel)) + 1 == len(set(ids))
 
 
 def test_expected_failed_checks_become_strict_xfails():
@@ -70,7 +71,7 @@ def test_checks_for_kinds_classes_and_partials():
     assert checks_for(functools.partial(BoringBEVModel, channels=4)) == checks_for("bev_models")
     assert [c.name for c in checks_for(BoringSynthesizer)][0] == "check_fit"
     assert all(isinstance(c, Check) and c.kind == "datasets" for c in checks_for(BoringDataset))
-    with pytest.raises(ConfigError, match="cannot tell the plugin kind of int"):
+    with pytest.raises(ConfigError, match="int should subclass one of vrkit.interfaces' BEVModel, ViewSynthesizer, DatasetAdapter or Exporter"):
         checks_for(int)
     with pytest.raises(ConfigError, match="unknown plugin kind 'models'"):
         checks_for("models")
@@ -198,6 +199,31 @@ class IgnoresExtrinsics(BoringBEVModel):
         return super().forward(images, intrinsics, fixed)
 
 
+class OnlyTranslation(BoringBEVModel):
+    """Reads where the cameras are, not where they look."""
+
+    def forward(self, images, intrinsics, extrinsics):
+        fixed = extrinsics.clone()
+        fixed[..., :3, :3] = torch.as_tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], dtype=extrinsics.dtype)
+        return super().forward(images, intrinsics, fixed)
+
+
+class OnlyRotation(BoringBEVModel):
+    """Reads where the cameras look, not where they are."""
+
+    def forward(self, images, intrinsics, extrinsics):
+        fixed = extrinsics.clone()
+        fixed[..., :3, 3] = 0.0
+        return super().forward(images, intrinsics, fixed)
+
+
+class Transposed(BoringBEVModel):
+    """Returns [B, C, Y, X]: on a square grid it would pass."""
+
+    def forward(self, images, intrinsics, extrinsics):
+        return super().forward(images, intrinsics, extrinsics).transpose(-1, -2).contiguous()
+
+
 class IgnoresIntrinsics(BoringBEVModel):
     def forward(self, images, intrinsics, extrinsics):
         H, W = images.shape[-2:]
@@ -276,8 +302,11 @@ class SeedlessInit(BoringBEVModel):
 @pytest.mark.parametrize(
     "broken, check, message",
     [
-        (WrongShape, "check_output_shape", "BEV model WrongShape should return logits of shape [B, C, X, Y] = [2, 2, 32, 32] for 1 camera(s); found shape [2, 1, 32, 32]"),
-        (IgnoresExtrinsics, "check_uses_extrinsics", "BEV model IgnoresExtrinsics should use the extrinsics (cameras turned 30 deg and moved 2 m change the logits); found identical logits"),
+        (WrongShape, "check_output_shape", "BEV model WrongShape should return logits of shape [B, C, X, Y] = [2, 2, 32, 24] for 1 camera(s); found shape [2, 1, 32, 24]"),
+        (IgnoresExtrinsics, "check_uses_extrinsics", "BEV model IgnoresExtrinsics should use the rotation of the extrinsics (cameras turned 30 deg in place change the logits); found identical logits"),
+        (OnlyTranslation, "check_uses_extrinsics", "BEV model OnlyTranslation should use the rotation of the extrinsics (cameras turned 30 deg in place change the logits); found identical logits"),
+        (OnlyRotation, "check_uses_extrinsics", "BEV model OnlyRotation should use the translation of the extrinsics (cameras moved 2 m sideways, not turned, change the logits); found identical logits"),
+        (Transposed, "check_output_shape", "BEV model Transposed should return logits of shape [B, C, X, Y] = [2, 2, 32, 24] for 1 camera(s); found shape [2, 2, 24, 32]"),
         (IgnoresIntrinsics, "check_uses_intrinsics", "BEV model IgnoresIntrinsics should use the intrinsics (focal lengths x1.5 change the logits); found identical logits"),
         (NoisyForward, "check_deterministic", "BEV model NoisyForward should return the same logits for the same input and seed (in eval mode); found a largest difference of"),
         (SeedlessInit, "check_deterministic", "BEV model SeedlessInit should initialise identically under the same torch.manual_seed; found different head.2.bias"),
@@ -285,7 +314,7 @@ class SeedlessInit(BoringBEVModel):
         (ForgetsWeights, "check_state_dict_round_trip", "BEV model ForgetsWeights should give identical logits after load_state_dict into a new instance; found a largest difference of"),
         (PlainTensorAttribute, "check_device", "BEV model PlainTensorAttribute should register every tensor it keeps as a parameter or buffer (so it follows .to(device)); found plain tensor attribute(s) PlainTensorAttribute.scale"),
         (HardCodedDtype, "check_follows_dtype", "BEV model HardCodedDtype should run on float64 inputs after model.double(); found RuntimeError"),
-        (NoInputChecks, "check_refuses_bad_input", "BEV model NoInputChecks should refuse images without the batch dimension with vrkit.errors.ShapeError; found it returned shape [1, 2, 32, 32]"),
+        (NoInputChecks, "check_refuses_bad_input", "BEV model NoInputChecks should refuse images without the batch dimension with vrkit.errors.ShapeError; found it returned shape [1, 2, 32, 24]"),
         (NoBatchDim, "check_refuses_bad_input", "BEV model NoBatchDim should refuse images without the batch dimension with vrkit.errors.ShapeError; found ValueError"),
     ],
     ids=lambda v: v.__name__ if isinstance(v, type) else None,
@@ -364,6 +393,15 @@ class FitCrashes(BoringSynthesizer):
     requires_fit = True
 
 
+class IgnoresTargetPose(BoringSynthesizer):
+    """Resizes the source image to the target's size and returns it: right shapes, wrong view."""
+
+    def synthesize_frame(self, frame, target):
+        size = (target.cameras[0].height, target.cameras[0].width)
+        images = torch.nn.functional.interpolate(frame.images, size=size, mode="bilinear", align_corners=False)
+        return frame.replace(rig=target, images=images, valid=torch.ones_like(images[:, :1], dtype=torch.bool))
+
+
 @pytest.mark.parametrize(
     "broken, check, message",
     [
@@ -373,6 +411,7 @@ class FitCrashes(BoringSynthesizer):
         (SkipsNameCheck, "check_refuses_mismatched_cameras", "View synthesizer SkipsNameCheck should refuse a target rig with other camera names with vrkit.errors.ConfigError; found no error"),
         (NoisySynth, "check_deterministic", "View synthesizer NoisySynth should return the same frame for the same input and seed; found a largest image difference of"),
         (ForgetsFit, "check_state_dict_round_trip", "View synthesizer ForgetsFit should give the same output after load_state_dict into a new (unfitted) instance"),
+        (IgnoresTargetPose, "check_follows_rotation", "View synthesizer IgnoresTargetPose should move image content by the rotation homography for a pure rotation"),
         (FitCrashes, "check_fit", "View synthesizer FitCrashes should fit on 3 boring frames with a 2-step trainer; found NotImplementedError"),
     ],
     ids=lambda v: v.__name__ if isinstance(v, type) else None,
@@ -511,3 +550,59 @@ def test_example_options_may_name_the_grid():
 @parametrize_with_checks([HardCodedDtype], expected_failed_checks={"check_follows_dtype": "float32 only (test of xfail)"})
 def test_expected_failures_in_use(plugin, check):
     check(plugin)
+
+
+# -- the kit's own failures: one readable test each -------------------------------------------------
+
+
+class NotAPlugin:
+    """Has the methods, lacks the interface."""
+
+    def forward(self, images, intrinsics, extrinsics):
+        return images
+
+
+class RejectsExampleOptions(BoringBEVModel):
+    @classmethod
+    def example_options(cls):
+        return {"channels": 8, "colour": "red"}
+
+
+def test_a_class_outside_the_interfaces_is_one_failing_test_not_a_collection_error():
+    params = parametrize_with_checks([NotAPlugin, BoringBEVModel]).args[1]
+    assert [p.id for p in params if p.id.startswith("NotAPlugin")] == ["NotAPlugin-check_interface"]
+    assert sum(p.id.startswith("BoringBEVModel") for p in params) == len(checks_for(BoringBEVModel)) + 1
+    plugin, check = next(p.values for p in params if p.id == "NotAPlugin-check_interface")
+    with pytest.raises(ConformanceError, match="NotAPlugin should subclass one of vrkit.interfaces' BEVModel, .*; found a subclass of object"):
+        check(plugin)
+
+
+def test_rejected_example_options_fail_once_and_skip_the_rest():
+    params = {p.id: p.values for p in parametrize_with_checks([RejectsExampleOptions]).args[1]}
+    plugin, builds = params["RejectsExampleOptions-check_builds"]
+    with pytest.raises(ConformanceError, match=r"RejectsExampleOptions should build from its example options .*; found TypeError: .*colour"):
+        builds(plugin)
+    skipped = 0
+    for name, (plugin, check) in params.items():
+        if name.endswith("check_builds"):
+            continue
+        with pytest.raises(pytest.skip.Exception, match="see RejectsExampleOptions-check_builds"):
+            check(plugin)
+        skipped += 1
+    assert skipped == len(checks_for(RejectsExampleOptions))
+
+
+def test_check_entry_point_tests_the_name_a_recipe_uses():
+    from vrkit.registry import Registry
+    from vrkit.testing import check_entry_point
+
+    reg = Registry([])
+    reg.register("bev_models", "boring", BoringBEVModel)
+    reg.register("synthesizers", "warp", BoringSynthesizer)
+    assert check_entry_point("bev_models", "boring", BoringBEVModel, registry=reg) is BoringBEVModel
+    with pytest.raises(ConformanceError, match="entry point 'bornig' in group 'vrkit.bev_models' should load a plugin; found"):
+        check_entry_point("bev_models", "bornig", registry=reg)
+    with pytest.raises(ConformanceError, match="should load vrkit.testing.boring.WrongShape|should load .*WrongShape"):
+        check_entry_point("bev_models", "boring", WrongShape, registry=reg)
+    with pytest.raises(ConformanceError, match="entry point 'warp' in group 'vrkit.bev_models' should load a plugin"):
+        check_entry_point("bev_models", "warp", registry=reg)

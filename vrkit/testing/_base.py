@@ -6,7 +6,7 @@ import functools
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-__all__ = ["ConformanceError", "Check", "plugin_class", "plugin_label", "build"]
+__all__ = ["ConformanceError", "BuildError", "Check", "plugin_class", "plugin_label", "build", "build_failure"]
 
 
 class ConformanceError(AssertionError):
@@ -15,6 +15,17 @@ class ConformanceError(AssertionError):
     The message reads ``"<Kind> <Plugin> should <rule>; found <what happened>"``. It derives from
     ``AssertionError`` so test runners report it as a test failure, not as an error.
     """
+
+
+class BuildError(ConformanceError):
+    """The plugin cannot be built from its ``example_options()``: every check would fail the same
+    way, so :func:`vrkit.testing.parametrize_with_checks` reports it once (``check_builds``) and
+    skips the other checks of that plugin."""
+
+
+def build_failure(subject: str, err: BaseException) -> BuildError:
+    return BuildError(f"{subject} should build from its example options (example_options() passed to the "
+                      f"constructor); found {type(err).__name__}: {err}")
 
 
 @dataclass(frozen=True)

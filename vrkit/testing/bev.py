@@ -24,14 +24,15 @@ from torch import nn
 from vrkit.data.bev import BEVGrid
 from vrkit.errors import ShapeError
 from vrkit.geometry.transforms import OPENCV_TO_EGO, rotation_z
-from vrkit.testing._base import Check, ConformanceError, build, example_grid, fail, plugin_class, plugin_label
+from vrkit.testing._base import Check, ConformanceError, build, build_failure, example_grid, fail, plugin_class, plugin_label
 
 __all__ = ["DEFAULT_GRID", "BEV_CHECKS", "bev_inputs", "check_bev_model"]
 
 #: The grid checks use unless the caller or ``example_options()`` names one: two classes (so a
-#: model hard-coding one channel fails), 32 x 32 cells of 1 m around the ego vehicle.
+#: model hard-coding one channel fails), 32 x 24 cells of 1 m around the ego vehicle.
 DEFAULT_GRID = BEVGrid(
-    x=(-16.0, 16.0), y=(-16.0, 16.0), resolution=1.0,
+    # Not square (32 x 24 cells): logits transposed to [B, C, Y, X] cannot pass for [B, C, X, Y].
+    x=(-16.0, 16.0), y=(-12.0, 12.0), resolution=1.0,
     classes={"vehicle": ("vehicle.*",), "pedestrian": ("human.pedestrian.*",)},
 )
 
@@ -105,7 +106,7 @@ def _make(plugin: Any, grid: BEVGrid, seed: int = 0) -> nn.Module:
         except ConformanceError:
             raise
         except Exception as err:
-            raise fail(_subject(plugin), "build from its example options", f"{type(err).__name__}: {err}") from err
+            raise build_failure(_subject(plugin), err) from err
     if not isinstance(model, nn.Module):
         raise fail(_subject(plugin), "be a torch.nn.Module", f"a {type(model).__name__}")
     return model
@@ -330,18 +331,23 @@ def check_refuses_bad_input(plugin: Any, grid: BEVGrid | None = None) -> None:
 
 
 def check_uses_extrinsics(plugin: Any, grid: BEVGrid | None = None) -> None:
-    """Turning the cameras by 30 degrees and moving them 2 m changes the logits."""
+    """Each part of the extrinsics counts on its own: turning the cameras by 30 degrees in place
+    changes the logits, and so does moving them 2 m sideways without turning them."""
     grid = _grid(plugin, grid)
     model = _make(plugin, grid).eval()
     images, K, E = _default_inputs(model)
-    moved = E.clone()
+    turned, moved = E.clone(), E.clone()
     R = rotation_z(torch.tensor(math.radians(30.0), dtype=E.dtype))
-    moved[..., :3, :3] = R @ E[..., :3, :3]
+    turned[..., :3, :3] = R @ E[..., :3, :3]
     moved[..., :3, 3] = E[..., :3, 3] + torch.tensor([0.0, 2.0, 0.0], dtype=E.dtype)
     with torch.no_grad():
-        a, b = _run(plugin, model, (images, K, E), "seeded inputs"), _run(plugin, model, (images, K, moved), "moved cameras")
+        a = _run(plugin, model, (images, K, E), "seeded inputs")
+        b = _run(plugin, model, (images, K, turned), "turned cameras")
+        c = _run(plugin, model, (images, K, moved), "moved cameras")
     if not _differs(a, b):
-        raise fail(_subject(plugin), "use the extrinsics (cameras turned 30 deg and moved 2 m change the logits)", "identical logits")
+        raise fail(_subject(plugin), "use the rotation of the extrinsics (cameras turned 30 deg in place change the logits)", "identical logits")
+    if not _differs(a, c):
+        raise fail(_subject(plugin), "use the translation of the extrinsics (cameras moved 2 m sideways, not turned, change the logits)", "identical logits")
 
 
 def check_uses_intrinsics(plugin: Any, grid: BEVGrid | None = None) -> None:

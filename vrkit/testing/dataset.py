@@ -14,7 +14,7 @@ import torch
 
 from vrkit.data.frame import Frame
 from vrkit.errors import ConfigError, UnsupportedRigError
-from vrkit.testing._base import Check, build, fail, plugin_label
+from vrkit.testing._base import Check, build, build_failure, fail, plugin_label
 
 __all__ = ["DATASET_CHECKS", "check_dataset_adapter"]
 
@@ -29,7 +29,7 @@ def _make(plugin: Any):
         try:
             return build(plugin)
         except Exception as err:
-            raise fail(_subject(plugin), "build from its example options", f"{type(err).__name__}: {err}") from err
+            raise build_failure(_subject(plugin), err) from err
 
 
 def _call(plugin: Any, what: str, fn, *args):

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from vrkit.errors import VrkitError
-from vrkit.testing._base import Check, build, fail, plugin_label
+from vrkit.testing._base import Check, build, build_failure, fail, plugin_label
 
 __all__ = ["EXPORTER_CHECKS", "check_exporter"]
 
@@ -26,9 +26,17 @@ def _splits():
     return {"train": BoringDataset(num_frames=2).frames("train")}
 
 
-def _export(plugin: Any, out: Path, **kwargs: Any) -> Path:
+def _make(plugin: Any):
     try:
-        return build(plugin).export(_splits(), out, **kwargs)
+        return build(plugin)
+    except Exception as err:
+        raise build_failure(_subject(plugin), err) from err
+
+
+def _export(plugin: Any, out: Path, **kwargs: Any) -> Path:
+    exporter = _make(plugin)
+    try:
+        return exporter.export(_splits(), out, **kwargs)
     except Exception as err:
         raise fail(_subject(plugin), "export two frames of BoringDataset", f"{type(err).__name__}: {err}") from err
 
@@ -53,7 +61,7 @@ def check_refuses_existing(plugin: Any) -> None:
         (out / "keep.txt").write_text("mine")
         should = "refuse an existing output folder with a vrkit.errors.VrkitError"
         try:
-            build(plugin).export(_splits(), out)
+            _make(plugin).export(_splits(), out)
         except VrkitError:
             pass
         except Exception as err:

@@ -16,7 +16,7 @@ from typing import Any
 import torch
 
 from vrkit.errors import ConfigError
-from vrkit.testing._base import Check, build, fail, plugin_label
+from vrkit.testing._base import Check, build, build_failure, fail, plugin_label
 
 __all__ = ["SYNTHESIZER_CHECKS", "FIT_TRAINER", "check_view_synthesizer"]
 
@@ -57,7 +57,7 @@ def _make(plugin: Any, seed: int = 0, fit: bool = True):
         try:
             synth = build(plugin)
         except Exception as err:
-            raise fail(_subject(plugin), "build from its example options", f"{type(err).__name__}: {err}") from err
+            raise build_failure(_subject(plugin), err) from err
         if fit and getattr(synth, "requires_fit", False):
             _fit(plugin, synth)
     return synth
@@ -179,6 +179,45 @@ def check_state_dict_round_trip(plugin: Any) -> None:
         raise fail(_subject(plugin), "give the same output after load_state_dict into a new (unfitted) instance", f"a largest image difference of {diff:.3g}")
 
 
+#: A pure rotation's known answer: content seen along a ray lands where the turned camera sees that
+#: ray, whatever the depth. Bright spots must land within this many pixels of it (resampling and a
+#: learned mesh blur them a little; a synthesizer that ignores the target pose misses by ~7 px).
+ROTATION_PEAK_TOLERANCE_PX = 1.5
+#: The turn of that check: 8 deg of yaw moves content ~7 px in the 64 px wide CAM_FRONT image.
+ROTATION_YAW_DEG = 8.0
+
+
+def check_follows_rotation(plugin: Any) -> None:
+    """A pure rotation of the target has a known answer (the rotation homography): bright spots
+    seen by the source camera appear where the turned target camera sees the same rays."""
+    frame = _frame()
+    cam = frame.rig.cameras[0]
+    h, w = cam.height, cam.width
+    target = frame.rig.perturb(yaw=math.radians(ROTATION_YAW_DEG))
+    points = torch.tensor([[25.0, 1.5, 1.0], [25.0, -4.0, 2.0]], dtype=torch.float64)  # ego metres, far ahead
+    uv_s, _, _ = cam.project_ego(points)
+    uv_t, _, _ = target.cameras[0].project_ego(points)
+    v, u = torch.meshgrid(torch.arange(float(h)), torch.arange(float(w)), indexing="ij")
+    spots = sum(torch.exp(-((u - float(p[0])) ** 2 + (v - float(p[1])) ** 2) / (2 * 1.2**2)) for p in uv_s)
+    images = frame.images.clone()
+    images[0] = (0.1 + 0.8 * spots.clamp(max=1.0)).float().expand(3, h, w)
+    out = _synth(plugin, _make(plugin), frame.replace(images=images), target, f"into the rig turned {ROTATION_YAW_DEG:g} deg")
+    found = out.images[0].mean(0)
+    for k, p in enumerate(uv_t):
+        # the brightest pixel within 4 px of where the spot belongs, and of where it was
+        x, y = float(p[0]), float(p[1])
+        y0, y1, x0, x1 = max(int(y) - 4, 0), min(int(y) + 5, h), max(int(x) - 4, 0), min(int(x) + 5, w)
+        window = found[y0:y1, x0:x1]
+        peak = int(window.argmax())
+        py, px = y0 + peak // window.shape[1], x0 + peak % window.shape[1]
+        miss = math.hypot(px - x, py - y)
+        if miss > ROTATION_PEAK_TOLERANCE_PX or float(window.max()) < 0.5:
+            raise fail(_subject(plugin), f"move image content by the rotation homography for a pure rotation (a spot "
+                       f"at source pixel ({float(uv_s[k][0]):.1f}, {float(uv_s[k][1]):.1f}) belongs at ({x:.1f}, {y:.1f}) "
+                       f"within {ROTATION_PEAK_TOLERANCE_PX} px)",
+                       f"the brightest pixel near it at ({px}, {py}), {miss:.1f} px away, value {float(window.max()):.2f}")
+
+
 def check_fit(plugin: Any) -> None:
     """``fit()`` on a few boring frames runs (and is accepted and ignored when ``requires_fit`` is False)."""
     synth = _make(plugin, fit=False)
@@ -191,6 +230,7 @@ SYNTHESIZER_CHECKS: tuple[Check, ...] = tuple(
         check_fit,
         check_identity,
         check_output_rig_and_shapes,
+        check_follows_rotation,
         check_boxes_unchanged,
         check_refuses_mismatched_cameras,
         check_deterministic,
