@@ -469,6 +469,30 @@ class Empty(BoringDataset):
         return {"num_frames": 0}
 
 
+class EagerFrames(BoringDataset):
+    """Reads every frame when frames() is called."""
+
+    def frames(self, split, rig=None):
+        self.check_split(split)
+        rig = self.check_rig(rig)
+        return [self.frame(split, i, rig) for i in range(self.num_frames)]
+
+
+class FullSizeIntrinsics(BoringDataset):
+    """64x32 images described with the full-size (1600x900) camera's intrinsics."""
+
+    def frame(self, split, index, rig):
+        import dataclasses
+
+        from vrkit.rig import RigSpec
+        from vrkit.rig import preset as load_preset
+
+        f = super().frame(split, index, rig)
+        full = load_preset("nuscenes_front").cameras[0].model
+        cams = tuple(dataclasses.replace(c, model=full) for c in f.rig.cameras)
+        return f.replace(rig=RigSpec(f.rig.name, cams, f.rig.deltas))
+
+
 class ClaimsRendering(BoringDataset):
     """Says it renders any rig but returns source-rig frames."""
 
@@ -489,6 +513,8 @@ class ClaimsRendering(BoringDataset):
         (BadNeighbours, "check_neighbours", "Dataset adapter BadNeighbours should give neighbours as {int offset: index in [0, 3)}; found 1: 10 in frame 0 of 'train'"),
         (Flaky, "check_deterministic_reads", "Dataset adapter Flaky should return equal frames when the same index is read twice"),
         (ListSplits, "check_splits", "Dataset adapter ListSplits should return a non-empty tuple of split names (str) from splits(); found ['train', 'val']"),
+        (EagerFrames, "check_lazy_frames", "Dataset adapter EagerFrames should return frames lazily (frames() reads nothing; a frame is read when indexed, e.g. with vrkit.LazyFrames); found frames() called frame() 3 times"),
+        (FullSizeIntrinsics, "check_intrinsics_fit_images", "Dataset adapter FullSizeIntrinsics should give intrinsics of the 64x32 images it returns (principal point inside the image; scale them with the images); found camera CAM_FRONT with principal point"),
         (Empty, "check_splits", "Dataset adapter Empty should return at least one frame for split 'train'; found an empty sequence"),
     ],
     ids=lambda v: v.__name__ if isinstance(v, type) else None,

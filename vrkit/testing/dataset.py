@@ -7,6 +7,7 @@ reads only a few frames (the first and last of a split), so it stays fast on a l
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -174,11 +175,67 @@ def check_boxes_finite(plugin: Any) -> None:
                 raise fail(_subject(plugin), "return finite boxes", f"NaN or infinity in frame {i} of {split!r}")
 
 
+#: ``frames()`` may take this long before it counts as doing the reading itself, when it also
+#: takes longer than :data:`EAGER_READS` frame reads (generous: an index may be built there).
+EAGER_SECONDS = 1.0
+EAGER_READS = 5
+
+
+def check_lazy_frames(plugin: Any) -> None:
+    """``frames()`` returns a lazy sequence: it reads no frame itself (``frame()`` is not called
+    until an index is read) and takes no longer than a few reads of one frame."""
+    data = _make(plugin)
+    split = _splits(plugin, data)[0]
+    calls = []
+    original = data.frame
+
+    def counting(*args, **kwargs):
+        calls.append(args)
+        return original(*args, **kwargs)
+
+    data.frame = counting  # an instance attribute: what frames() binds, if it reads through frame()
+    try:
+        start = time.perf_counter()
+        frames = _frames(plugin, data, split)
+        listing = time.perf_counter() - start
+        read_calls = len(calls)
+        start = time.perf_counter()
+        _read(plugin, frames, 0, split)
+        one_read = time.perf_counter() - start
+    finally:
+        del data.frame
+    if read_calls:
+        raise fail(_subject(plugin), "return frames lazily (frames() reads nothing; a frame is read when indexed, "
+                   "e.g. with vrkit.LazyFrames)", f"frames() called frame() {read_calls} times")
+    if listing > EAGER_SECONDS and listing > EAGER_READS * one_read:
+        raise fail(_subject(plugin), "return frames lazily (frames() reads nothing; a frame is read when indexed)",
+                   f"frames() took {listing:.2f} s, {listing / max(one_read, 1e-9):.0f} times one frame's read")
+
+
+def check_intrinsics_fit_images(plugin: Any) -> None:
+    """Every camera's principal point lies inside its images, and the rig's image size is the images' size."""
+    data = _make(plugin)
+    for split in _splits(plugin, data):
+        for i, frame in _sample(plugin, data, split):
+            h, w = frame.images.shape[-2:]
+            for cam in frame.rig.cameras:
+                if (cam.width, cam.height) != (w, h):
+                    raise fail(_subject(plugin), f"describe {w}x{h} images with cameras of that size",
+                               f"camera {cam.name} of {cam.width}x{cam.height} in frame {i} of {split!r}")
+                cx, cy = float(cam.model.cx), float(cam.model.cy)
+                if not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
+                    raise fail(_subject(plugin), f"give intrinsics of the {w}x{h} images it returns (principal point "
+                               "inside the image; scale them with the images)",
+                               f"camera {cam.name} with principal point ({cx:.1f}, {cy:.1f}) in frame {i} of {split!r}")
+
+
 DATASET_CHECKS: tuple[Check, ...] = tuple(
     Check(f.__name__, f, "datasets")
     for f in (
         check_splits,
+        check_lazy_frames,
         check_frames_valid,
+        check_intrinsics_fit_images,
         check_source_rig,
         check_unknown_split,
         check_foreign_rig,
