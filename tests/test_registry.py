@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from importlib.metadata import EntryPoint
 from pathlib import Path
@@ -406,3 +407,35 @@ def test_listing_plugins_imports_no_torch(args):
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr or "vrkit plugins imported torch"
     assert "lss" in done.stdout
+
+
+class Typed:
+    def __init__(self, frames_per_scene: int = 8, rate: float = 1.0, name: str | None = None, flag: bool = False, rig=None):
+        pass
+
+
+class SelfChecking(Typed):
+    @classmethod
+    def validate_options(cls, options):
+        if options.get("rate", 1.0) > 10:
+            raise ConfigError(f"rate must be at most 10, got {options['rate']}", key="rate")
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"frames_per_scene": "abc"}, "option 'frames_per_scene' must be int (the constructor says int); got 'abc'"),
+    ({"frames_per_scene": 2.5}, "option 'frames_per_scene' must be int"),
+    ({"flag": 1}, "option 'flag' must be bool"),
+    ({"name": 3}, "option 'name' must be str (the constructor says str | None); got 3"),
+])
+def test_option_types_are_checked_from_the_signature(options, message):
+    with pytest.raises(ConfigError, match=re.escape(message)) as info:
+        registry_module.check_options(Typed, options, plugin="datasets plugin 'typed'")
+    assert info.value.key == next(iter(options))
+
+
+def test_options_that_fit_the_signature_pass_and_plugins_may_check_their_own():
+    registry_module.check_options(Typed, {"frames_per_scene": 4, "rate": 2, "name": None, "flag": True, "rig": {"preset": "x"}})
+    registry_module.check_options(Typed, {"rate": "1e-3"})  # YAML reads 1e-3 as text
+    with pytest.raises(ConfigError, match="datasets plugin 'checked': rate must be at most 10, got 20") as info:
+        registry_module.check_options(SelfChecking, {"rate": 20}, plugin="datasets plugin 'checked'")
+    assert info.value.key == "rate"

@@ -269,3 +269,64 @@ def test_example_frames_are_spread_over_the_test_set(recipe_file, tmp_path):
     saved = torch.load(stage_folders(plan, out)["evaluate/source/source"] / EXAMPLES_FILE, weights_only=True)
     assert saved["index"] == [0, 5] and saved["prob"].shape[0] == 2  # first and last of the 6 frames
     assert (out / "examples" / "bev_source.png").is_file()
+
+
+# -- a misbehaving plugin at run time: one line naming the plugin and the stage ---------------------
+
+
+class TransposedModel(BoringBEVModel):
+    def forward(self, images, intrinsics, extrinsics):
+        return super().forward(images, intrinsics, extrinsics).transpose(-1, -2).contiguous()
+
+
+class Overbright(BoringSynthesizer):
+    def synthesize_frame(self, frame, target):
+        out = super().synthesize_frame(frame, target)
+        return out.replace(images=out.images * 1.5 + 0.1)
+
+
+class Crashes(BoringBEVModel):
+    def forward(self, images, intrinsics, extrinsics):
+        return {}["no such key"]
+
+
+def _cli(tmp_path, monkeypatch, capsys, plugin_kind, plugin, overrides):
+    import vrkit.registry
+    from vrkit.cli.main import main
+
+    reg = make_registry()
+    reg.register(plugin_kind, "odd", plugin)
+    monkeypatch.setattr(vrkit.registry, "default_registry", lambda: reg)
+    path = tmp_path / "r.yaml"
+    path.write_text(RECIPE.replace("grid: {x: [0, 16], y: [-8, 8]", "grid: {x: [0, 16], y: [-6, 6]"))
+    capsys.readouterr()
+    code = main(["run", str(path), "--out", str(tmp_path / "out"), *[a for o in overrides for a in ("--set", o)]])
+    return code, capsys.readouterr().err.strip().splitlines()
+
+
+def test_a_model_with_the_wrong_output_shape_is_stopped_at_its_first_batch(tmp_path, monkeypatch, capsys):
+    code, err = _cli(tmp_path, monkeypatch, capsys, "bev_models", TransposedModel,
+                     ["model.name=odd", "experiments=[{kind: source}]"])
+    assert code == 2 and len(err) == 1
+    assert err[0].startswith("vrkit: error: stage train/source: BEV model TransposedModel returned logits of shape [2, 1, 12, 16] "
+                             "for a batch of 2; expected [B, C, X, Y] = [2, 1, 16, 12]")
+
+
+def test_synthesized_images_outside_the_unit_range_are_refused(tmp_path, monkeypatch, capsys):
+    code, err = _cli(tmp_path, monkeypatch, capsys, "synthesizers", Overbright,
+                     ["synthesizers={odd: {name: odd}}", "experiments=[{kind: nvs, synthesizer: odd, fractions: [0.5]}]"])
+    assert code == 2 and len(err) == 1
+    assert err[0].startswith("vrkit: error: stage transform/odd/pitch-4/0.5: synthesizer 'odd' (source frame")
+    assert "returned images with values in [0.1, " in err[0] and err[0].endswith("expected [0, 1]")
+
+
+def test_an_exception_inside_a_plugin_is_one_line_and_a_log_file(tmp_path, monkeypatch, capsys):
+    code, err = _cli(tmp_path, monkeypatch, capsys, "bev_models", Crashes, ["model.name=odd", "experiments=[{kind: source}]"])
+    assert code == 2 and len(err) == 1
+    log = tmp_path / "out" / "logs" / "train-source.log"
+    assert err[0] == (f"vrkit: error: stage train/source: bev_models plugin 'odd' (test_runner.py:"
+                      f"{err[0].split('test_runner.py:')[1].split(')')[0]}) raised KeyError: 'no such key' (full traceback in {log})")
+    text = log.read_text()
+    assert "Traceback" in text and "KeyError" in text and "def forward" not in err[0]
+    assert (log.stat().st_mode & 0o777) == 0o644
+    assert not list((tmp_path / "out" / "stages").glob("train/*"))  # nothing half-written

@@ -20,6 +20,7 @@ __all__ = [
     "PluginLoadError",
     "PluginConflictError",
     "UnsupportedRigError",
+    "PluginFailure",
 ]
 
 
@@ -77,3 +78,10 @@ class PluginLoadError(PluginError):
 
 class PluginConflictError(PluginError):
     """Two distributions register the same name for the same kind of plugin."""
+
+
+class PluginFailure(VrkitError):
+    """A plugin misbehaved at run time: it returned what its interface rules out (logits of the
+    wrong shape, images outside [0, 1]) or raised an exception that is not a vrkit error. The
+    runner names the plugin and the stage, and keeps the full traceback in a log file."""
+

@@ -388,6 +388,53 @@ def check_options(cls: type, options: dict[str, Any], *, plugin: str | None = No
     ]
     if missing:
         raise ConfigError(f"{label}: missing required option(s) {', '.join(missing)}; accepted parameters: {_accepted(cls)}")
+    for key, value in options.items():
+        p = params.get(key)
+        wanted = _simple_types(p.annotation) if p is not None else None
+        if wanted is not None and value is not None and not _is_a(value, wanted):
+            names = " or ".join(t.__name__ for t in wanted)
+            raise ConfigError(f"{label}: option {key!r} must be {names} (the constructor says {p.annotation}); got {value!r}", key=key)
+    validate = getattr(cls, "validate_options", None)
+    if callable(validate):  # a plugin's own checks of its option values, before any stage runs
+        try:
+            validate(dict(options))
+        except ConfigError as err:
+            raise ConfigError(f"{label}: {err.message}", key=err.key) from None
+
+
+_SIMPLE = {"int": int, "float": float, "bool": bool, "str": str}
+_NUMERIC_TEXT = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
+
+
+def _simple_types(annotation: Any) -> tuple[type, ...] | None:
+    """``(int,)`` for an annotation ``int``, ``"int | None"`` or ``Optional[int]``; None for anything richer."""
+    if isinstance(annotation, type) and annotation in _SIMPLE.values():
+        return (annotation,)
+    if not isinstance(annotation, str):
+        return None
+    text = annotation.strip()
+    if text.startswith("Optional[") and text.endswith("]"):
+        text = text[len("Optional["):-1]
+    parts = [t.strip() for t in text.split("|") if t.strip() != "None"]
+    if not parts or any(t not in _SIMPLE for t in parts):
+        return None
+    return tuple(_SIMPLE[t] for t in parts)
+
+
+def _is_a(value: Any, wanted: tuple[type, ...]) -> bool:
+    for t in wanted:
+        if t is bool and isinstance(value, bool):
+            return True
+        if t is int and isinstance(value, int) and not isinstance(value, bool):
+            return True
+        if t is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return True
+        if t is str and isinstance(value, str):
+            return True
+        # YAML reads 1e-3 as text: a number written so is still a number
+        if t in (int, float) and isinstance(value, str) and _NUMERIC_TEXT.match(value.strip()):
+            return True
+    return False
 
 
 # -- helpers --------------------------------------------------------------------------------------

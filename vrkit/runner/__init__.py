@@ -20,11 +20,12 @@ Example:
 from __future__ import annotations
 
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from vrkit.errors import ConfigError
+from vrkit.errors import ConfigError, PluginFailure, VrkitError
 from vrkit.recipes import Plan, Recipe, Stage
 from vrkit.runner.progress import Progress, format_seconds
 from vrkit.runner.store import OutputError, StageStore, os_error
@@ -139,6 +140,15 @@ def execute(
         except OSError as err:
             store.abort(tmp)
             raise os_error(err, tmp.parent) from None
+        except PluginFailure as err:
+            store.abort(tmp)
+            raise PluginFailure(f"stage {stage.id}: {err}") from None
+        except VrkitError:
+            store.abort(tmp)
+            raise
+        except Exception as err:  # a bug in plugin (or vrkit) code: one line here, the traceback in a file
+            store.abort(tmp)
+            raise _failure(recipe, stage, err, out) from None
         except BaseException:
             store.abort(tmp)
             raise
@@ -152,6 +162,48 @@ def execute(
     if not quiet:
         progress._print(f"finished {len(ran)} stage(s), reused {len(reused)}, in {format_seconds(total)}; outputs in {out}")
     return RunSummary(ran=ran, reused=reused, seconds=total)
+
+
+LOGS_DIR = "logs"
+
+
+def _stage_plugin(recipe: Recipe, stage: Stage):
+    """The plugin a stage runs: its data set, synthesizer or model (None for the report)."""
+    if stage.kind == "prepare":
+        return recipe.data.adapter_for(stage.info.get("domain", "train"))
+    if stage.kind in ("fit", "transform"):
+        return recipe.synthesizers.get(stage.info.get("synthesizer", ""))
+    if stage.kind in ("train", "evaluate"):
+        return recipe.model
+    return None
+
+
+def _failure(recipe: Recipe, stage: Stage, err: Exception, out: Path) -> PluginFailure:
+    """One line naming the stage and the plugin whose code raised ``err`` (or vrkit, when none of
+    the plugin's frames is in the traceback), with the traceback written to ``<out>/logs/``."""
+    import traceback
+
+    from vrkit.cache import atomic_write_text
+    from vrkit.runner.store import slug
+
+    ref = _stage_plugin(recipe, stage)
+    frames = traceback.extract_tb(err.__traceback__)
+    culprit = "vrkit"
+    if ref is not None and ref.cls is not None:
+        package = Path(sys.modules[ref.cls.__module__].__file__ or "").parent if ref.cls.__module__ in sys.modules else None
+        inside = [f for f in frames if package is not None and Path(f.filename).is_relative_to(package)]
+        culprit = f"{ref.kind} plugin {ref.name!r}" + (f" ({Path(inside[-1].filename).name}:{inside[-1].lineno})" if inside else "")
+    log = out / LOGS_DIR / f"{stage.kind}-{slug(stage.id)}.log"
+    text = "".join(traceback.format_exception(type(err), err, err.__traceback__))
+    try:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(log, f"stage {stage.id} ({stage.kind}, key {stage.key})\n{text}")
+        os.chmod(log, 0o644)
+        where = f"full traceback in {log}"
+    except OSError:
+        where = "the traceback could not be written to the output folder"
+    message = " ".join(str(err).split()) or "(no message)"
+    return PluginFailure(f"stage {stage.id}: {culprit} raised {type(err).__name__}: {message} ({where})")
 
 
 def _plain(value: Any) -> Any:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
-from vrkit.errors import ConfigError, DataError, UnsupportedRigError
+from vrkit.errors import ConfigError, DataError, PluginFailure, UnsupportedRigError
 from vrkit.recipes import SOURCE, Recipe, Stage
 from vrkit.runner.data import (
     PreparedFrames,
@@ -215,7 +215,9 @@ def run_transform(ctx: StageContext) -> dict[str, Any]:
 
     def frames():
         for k, (i, t) in enumerate(zip(chosen, which)):
-            yield synth.synthesize(source[int(i)], rigs[int(t)])
+            out = synth.synthesize(source[int(i)], rigs[int(t)])
+            check_synthesized(out, rigs[int(t)], info["synthesizer"], int(i))
+            yield out
             ctx.progress(k + 1, total)
 
     out = pack_frames(frames(), r.grid, source_index=chosen.tolist())
@@ -224,6 +226,27 @@ def run_transform(ctx: StageContext) -> dict[str, Any]:
     save_prepared(out, ctx.out)
     _transform_examples(ctx, source, chosen, which, rigs, labels, out)
     return {"frames": total, "of": len(source), "targets": labels}
+
+
+def check_synthesized(out: Any, target: Any, name: str, index: int) -> None:
+    """Raise :class:`~vrkit.errors.PluginFailure` unless synthesizer ``name``'s frame (from source
+    frame ``index``) is of ``target``'s rig and size, with images in [0, 1] and a bool valid mask:
+    what its interface promises, and what training would otherwise silently take."""
+    from vrkit.data import Frame
+
+    where = f"synthesizer {name!r} (source frame {index})"
+    if not isinstance(out, Frame):
+        raise PluginFailure(f"{where} returned a {type(out).__name__}; expected a vrkit.data.Frame")
+    if out.rig != target:
+        raise PluginFailure(f"{where} returned a frame of rig {out.rig.name!r}; expected the target rig {target.name!r}")
+    n, (w, h) = len(target.cameras), (target.cameras[0].width, target.cameras[0].height)
+    if list(out.images.shape) != [n, 3, h, w] or not out.images.is_floating_point():
+        raise PluginFailure(f"{where} returned {out.images.dtype} images {list(out.images.shape)}; expected float [{n}, 3, {h}, {w}]")
+    lo, hi = float(out.images.min()), float(out.images.max())
+    if not (0.0 <= lo and hi <= 1.0):  # also false for NaN
+        raise PluginFailure(f"{where} returned images with values in [{lo:.3g}, {hi:.3g}]; expected [0, 1]")
+    if out.valid is not None and (out.valid.dtype != torch.bool or list(out.valid.shape) != [n, 1, h, w]):
+        raise PluginFailure(f"{where} returned a {out.valid.dtype} valid mask {list(out.valid.shape)}; expected bool [{n}, 1, {h}, {w}]")
 
 
 def _target_rig(ctx: StageContext, label: str):
@@ -413,6 +436,7 @@ def run_evaluate(ctx: StageContext) -> dict[str, Any]:
     from torchmetrics.classification import BinaryJaccardIndex
 
     from vrkit.training import IGNORE_INDEX, counted_cells
+    from vrkit.training.task import check_logits
 
     r, stage = ctx.recipe, ctx.stage
     spec, _ = _train_spec(ctx)
@@ -443,6 +467,8 @@ def run_evaluate(ctx: StageContext) -> dict[str, Any]:
     with torch.inference_mode():
         for batch in loader:
             logits = model(batch["images"].to(device), batch["intrinsics"].to(device), batch["extrinsics"].to(device))
+            if done == 0:
+                check_logits(logits, model, len(batch["images"]))
             # Probabilities in [0, 1] make torchmetrics threshold at 0.5 = logits > 0, never guess.
             prob = torch.sigmoid(logits.float())
             target = batch["bev"].to(device).long()

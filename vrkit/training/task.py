@@ -9,11 +9,27 @@ import torch
 from torch import nn
 from torchmetrics.classification import BinaryJaccardIndex
 
-from vrkit.errors import ConfigError, VrkitError
+from vrkit.errors import ConfigError, PluginFailure, VrkitError
 from vrkit.interfaces import BEVModel
 from vrkit.training.losses import LOSSES, bev_loss
 
-__all__ = ["BEVTask", "NonFiniteLossError", "SCHEDULES", "OPTIMIZERS", "IGNORE_INDEX", "counted_cells"]
+__all__ = ["BEVTask", "NonFiniteLossError", "SCHEDULES", "OPTIMIZERS", "IGNORE_INDEX", "counted_cells", "check_logits"]
+
+
+def check_logits(logits: Any, model: BEVModel, batch: int) -> None:
+    """Raise :class:`~vrkit.errors.PluginFailure` unless ``logits`` are finite floats ``[B, C, X, Y]``
+    on the model's grid: what the runner checks on a model's first batch, before any loss."""
+    name = type(model).__name__
+    expected = [batch, *model.grid.shape]
+    if not isinstance(logits, torch.Tensor):
+        raise PluginFailure(f"BEV model {name} returned a {type(logits).__name__}; expected logits [B, C, X, Y] = {expected}")
+    if list(logits.shape) != expected:
+        raise PluginFailure(f"BEV model {name} returned logits of shape {list(logits.shape)} for a batch of {batch}; "
+                            f"expected [B, C, X, Y] = {expected} on the recipe's grid ({model.grid.shape[0]} classes, "
+                            f"{model.grid.shape[1]} x {model.grid.shape[2]} cells)")
+    if not logits.is_floating_point() or not bool(torch.isfinite(logits).all()):
+        raise PluginFailure(f"BEV model {name} returned {'non-float' if not logits.is_floating_point() else 'NaN or infinite'} "
+                            f"logits on its first batch; expected finite floats")
 
 SCHEDULES = ("cosine", "onecycle", "constant")
 OPTIMIZERS = ("adamw", "adam")
@@ -87,6 +103,7 @@ class BEVTask(L.LightningModule):
             raise ConfigError(f"lr must be positive, got {lr}", key="task.lr")
         self.save_hyperparameters(ignore=["model"])
         self.model = model
+        self._output_checked = False
         self.class_names = model.grid.class_names
         self._test_names: list[str] | None = list(eval_names) if eval_names is not None else None
         self._val_names: list[str] | None = list(val_names) if val_names is not None else None
@@ -145,6 +162,9 @@ class BEVTask(L.LightningModule):
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         logits = self(batch["images"], batch["intrinsics"], batch["extrinsics"])
+        if not self._output_checked:  # the first batch: a wrong shape must not end in a loss-shape traceback
+            check_logits(logits, self.model, batch["images"].shape[0])
+            self._output_checked = True
         target, mask = self._targets(batch)
         loss = self._loss(logits, target, mask)
         if not torch.isfinite(loss):
