@@ -439,3 +439,19 @@ def test_options_that_fit_the_signature_pass_and_plugins_may_check_their_own():
     with pytest.raises(ConfigError, match="datasets plugin 'checked': rate must be at most 10, got 20") as info:
         registry_module.check_options(SelfChecking, {"rate": 20}, plugin="datasets plugin 'checked'")
     assert info.value.key == "rate"
+
+
+def test_check_one_plugin_by_name_or_kind_and_name(capsys):
+    reg = Registry([])
+    reg.register("bev_models", "boring", BoringBEVModel)
+    reg.register("synthesizers", "boring", BoringSynthesizer)
+    reg.register("datasets", "plain", BoringDataset)
+    args = argparse.Namespace(check="synthesizers:boring", json=True, kind=None)
+    assert plugins_cli.run(args, registry=reg) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [(r["kind"], r["name"], r["check"]) for r in rows] == [("synthesizers", "boring", "pass")]
+    args = argparse.Namespace(check="plain", json=True, kind=None)
+    assert plugins_cli.run(args, registry=reg) == 0
+    assert [r["name"] for r in json.loads(capsys.readouterr().out)] == ["plain"]
+    with pytest.raises(ConfigError, match="no installed plugin 'nope'; expected NAME or KIND:NAME, one of bev_models:boring"):
+        plugins_cli.run(argparse.Namespace(check="nope", json=False, kind=None), registry=reg)

@@ -23,6 +23,7 @@ _EXPORTS: dict[str, str] = {
     "Boxes3D": "vrkit.data",
     "DEFAULT_CLASSES": "vrkit.data",
     "Frame": "vrkit.data",
+    "LazyFrames": "vrkit.data",
     # rigs and cameras
     "CameraSpec": "vrkit.rig",
     "FThetaModel": "vrkit.rig",
@@ -35,6 +36,7 @@ _EXPORTS: dict[str, str] = {
     # plugin interfaces and registry
     "BEVModel": "vrkit.interfaces",
     "DatasetAdapter": "vrkit.interfaces",
+    "Exporter": "vrkit.interfaces",
     "ViewSynthesizer": "vrkit.interfaces",
     "Registry": "vrkit.registry",
     "default_registry": "vrkit.registry",
@@ -54,6 +56,7 @@ _EXPORTS: dict[str, str] = {
     "PluginNotFoundError": "vrkit.errors",
     "PluginLoadError": "vrkit.errors",
     "PluginConflictError": "vrkit.errors",
+    "PluginFailure": "vrkit.errors",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -73,12 +76,13 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:  # static analysers and IDEs see the eager imports
-    from vrkit.data import DEFAULT_CLASSES, BEVGrid, Boxes3D, Frame
+    from vrkit.data import DEFAULT_CLASSES, BEVGrid, Boxes3D, Frame, LazyFrames
     from vrkit.errors import (
         ConfigError,
         DataError,
         PluginConflictError,
         PluginError,
+        PluginFailure,
         PluginLoadError,
         PluginNotFoundError,
         RigError,
@@ -86,7 +90,7 @@ if TYPE_CHECKING:  # static analysers and IDEs see the eager imports
         UnsupportedRigError,
         VrkitError,
     )
-    from vrkit.interfaces import BEVModel, DatasetAdapter, ViewSynthesizer
+    from vrkit.interfaces import BEVModel, DatasetAdapter, Exporter, ViewSynthesizer
     from vrkit.recipes import build_plan, load_recipe
     from vrkit.registry import Registry, create_plugin, default_registry, get_plugin
     from vrkit.rig import CameraSpec, FThetaModel, PinholeModel, RigSpec, SweepPoint, expand_sweep, load_rig, preset

@@ -1,9 +1,10 @@
-"""``vrkit plugins [--check] [--json] [--kind KIND]``: list the installed plugins, optionally check them.
+"""``vrkit plugins [--check [[KIND:]NAME]] [--json] [--kind KIND]``: list the installed plugins, optionally check them.
 
-Listing reads metadata only. ``--check`` imports every plugin, builds a small instance from its
-``example_options()`` and runs its kind's conformance checks (:func:`vrkit.testing.check_plugin`);
-the exit status is 1 when any plugin fails to load or fails a check. A name conflict or a broken
-plugin is shown in the table, never a crash.
+Listing reads metadata only (no torch: it takes a fraction of a second). ``--check`` imports every
+plugin, builds a small instance from its ``example_options()`` and runs its kind's conformance
+checks (:func:`vrkit.testing.check_plugin`); ``--check NAME`` (or ``KIND:NAME``) checks that one
+plugin only. The exit status is 1 when a checked plugin fails to load or fails a check. A name
+conflict or a broken plugin is shown in the table, never a crash.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="list installed plugins (datasets, synthesizers, BEV models)",
         description="List the plugins registered through entry points; --check imports each and runs its conformance checks.",
     )
-    parser.add_argument("--check", action="store_true", help="import each plugin and run its conformance checks; exit 1 on any failure")
+    parser.add_argument("--check", nargs="?", const=True, default=False, metavar="[KIND:]NAME",
+                        help="import each plugin (or only NAME, or KIND:NAME) and run its conformance checks; exit 1 on any failure")
     parser.add_argument("--json", action="store_true", help="print one JSON array of objects instead of a table")
     parser.add_argument("--kind", choices=list(KINDS), help="only plugins of this kind")
     return parser
@@ -32,12 +34,15 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace, registry: Registry | None = None) -> int:
     registry = registry if registry is not None else default_registry()
-    infos = registry.entries(args.kind)
+    infos = _selected(registry.entries(args.kind), args.check, registry)
     results: dict[tuple[str, str, str], tuple[str, str]] = {}
     if args.check:
-        for info in infos:
-            results[(info.kind, info.name, info.distribution)] = _check(registry, info)
-        infos = registry.entries(args.kind)  # statuses now reflect the load attempts
+        with _quiet_lightning():
+            for info in infos:
+                results[(info.kind, info.name, info.distribution)] = _check(registry, info)
+        keep = {(i.kind, i.name, i.distribution) for i in infos}
+        # statuses now reflect the load attempts
+        infos = [i for i in registry.entries(args.kind) if (i.kind, i.name, i.distribution) in keep]
     rows = []
     for info in infos:
         row = _row(info)
@@ -49,6 +54,46 @@ def run(args: argparse.Namespace, registry: Registry | None = None) -> int:
     else:
         print(_table(rows, check=args.check))
     return 1 if any(r.get("check") == "fail" for r in rows) else 0
+
+
+def _selected(infos: list[PluginInfo], check: Any, registry: Registry) -> list[PluginInfo]:
+    """All entries, or those ``--check NAME`` / ``KIND:NAME`` names."""
+    if not isinstance(check, str):
+        return infos
+    from vrkit.errors import ConfigError
+
+    kind, _, name = check.rpartition(":") if check.count(":") == 1 and check.split(":", 1)[0] in KINDS else ("", "", check)
+    chosen = [i for i in infos if name in (i.name, f"{i.distribution}:{i.name}") and (not kind or i.kind == kind)]
+    if not chosen:
+        known = sorted({f"{i.kind}:{i.name}" for i in infos})
+        raise ConfigError(f"no installed plugin {check!r}; expected NAME or KIND:NAME, one of {', '.join(known)}", key="--check")
+    return chosen
+
+
+class _quiet_lightning:
+    """Lightning's banners ("GPU available: ...") and warnings are noise in a check listing."""
+
+    def __enter__(self):
+        import logging
+        import warnings
+
+        self._warnings = warnings.catch_warnings()
+        self._warnings.__enter__()
+        warnings.simplefilter("ignore")
+        self._levels = {}
+        for name in ("lightning", "lightning.pytorch", "lightning.fabric", "pytorch_lightning"):
+            logger = logging.getLogger(name)
+            self._levels[name] = logger.level
+            logger.setLevel(logging.ERROR)
+        return self
+
+    def __exit__(self, *exc):
+        import logging
+
+        for name, level in self._levels.items():
+            logging.getLogger(name).setLevel(level)
+        self._warnings.__exit__(*exc)
+        return False
 
 
 def _row(info: PluginInfo) -> dict[str, Any]:
