@@ -455,3 +455,39 @@ def test_check_one_plugin_by_name_or_kind_and_name(capsys):
     assert [r["name"] for r in json.loads(capsys.readouterr().out)] == ["plain"]
     with pytest.raises(ConfigError, match="no installed plugin 'nope'; expected NAME or KIND:NAME, one of bev_models:boring"):
         plugins_cli.run(argparse.Namespace(check="nope", json=False, kind=None), registry=reg)
+
+
+def test_disabling_one_distributions_provider_keeps_the_other(tmp_path):
+    a = fake_distribution(tmp_path / "a", "acme-a", "1.0", {"vrkit.bev_models": {"net": "vrkit.testing.boring:BoringBEVModel"}})
+    b = fake_distribution(tmp_path / "b", "acme-b", "2.0", {"vrkit.bev_models": {"net": "fixtures.lazy_plugin:LazyModel"}})
+    reg = Registry.from_paths([a, b], disabled=["acme_b:net"])
+    assert reg.names("bev_models") == ["net"]
+    assert {i.distribution: i.status for i in reg.entries()} == {"acme-a": "not loaded", "acme-b": "disabled"}
+    assert reg.get("bev_models", "net") is BoringBEVModel
+    both = Registry.from_paths([a, b], disabled=["acme-a:net", "acme-b:net"])
+    with pytest.raises(PluginNotFoundError, match="is disabled"):
+        both.get("bev_models", "net")
+    # the conflict error's hint is one that works
+    with pytest.raises(PluginConflictError, match=r"block one with \$VRKIT_DISABLE_PLUGINS=acme-a:net"):
+        Registry.from_paths([a, b], disabled=()).get("bev_models", "net")
+
+
+def test_a_third_party_lss_leaves_the_shipped_recipes_working(tmp_path, capsys):
+    """First-party names stay first-party: the plain name is vrkit's, with one warning line."""
+    from importlib import metadata
+
+    from vrkit.recipes import build_plan, load_recipe
+
+    other = fake_distribution(tmp_path / "acme", "acme-vr", "0.3", {"vrkit.bev_models": {"lss": "fixtures.lazy_plugin:LazyModel"}})
+    shipped = [ep for ep in metadata.distribution("vrkit").entry_points if ep.group.startswith("vrkit.")]
+    reg = Registry([*shipped, *metadata.distributions(path=[str(other)]).__iter__().__next__().entry_points], disabled=())
+    statuses = {(i.name, i.distribution): i.status for i in reg.entries("bev_models")}
+    assert statuses[("lss", "acme-vr")] == "shadowed by vrkit==0.2.0: name it acme-vr:lss"
+    recipe = load_recipe(Path(__file__).resolve().parents[1] / "recipes" / "pitch_sweep.yaml", registry=reg)
+    assert recipe.model.distribution == "vrkit" and recipe.model.cls.__module__.startswith("vrkit_lss")
+    assert len(build_plan(recipe)) > 0
+    reg.get("bev_models", "lss")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["vrkit: warning: bev_models plugin 'lss' is vrkit's own; acme-vr==0.3 (acme-vr:lss) also registers it "
+                   "and is reached as 'distribution:lss'"]
+    assert reg.get("bev_models", "acme-vr:lss").__name__ == "LazyModel"

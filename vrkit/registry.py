@@ -18,14 +18,19 @@ Decisions (documented here because plugin authors rely on them):
   declarations (``example_options()``, ``image_stride``, ``requires_fit``, ``renders_any_rig``)
   without building an instance, and validates recipe options against the constructor signature.
   A factory is easily turned into a subclass whose ``__init__`` does the work.
-- **Conflicts are reported at use.** Two *different* distributions registering one
+- **Conflicts are reported at use.** Two *different* third-party distributions registering one
   ``(kind, name)`` make that name unusable: :meth:`Registry.get` raises
   :class:`~vrkit.errors.PluginConflictError` naming both, while :meth:`Registry.entries` still
   lists both (status ``error: ...``) so ``vrkit plugins`` shows the conflict instead of crashing.
   ``"distribution:name"`` picks one provider explicitly. The same distribution seen twice (a
   duplicate ``sys.path`` entry) counts once.
-- **Blocking.** ``VRKIT_DISABLE_PLUGINS=name1,kind:name2`` disables plugins (like pytest's
-  ``-p no:name``): they are listed with status ``disabled`` and cannot be loaded.
+- **First-party names stay first-party.** When a third-party distribution also registers a name
+  that vrkit itself provides (``lss``), the plain name keeps meaning vrkit's plugin, so shipped
+  recipes keep working; using it prints one warning line naming the other distribution, which is
+  reached as ``"distribution:name"``.
+- **Blocking.** ``VRKIT_DISABLE_PLUGINS=name1,kind:name2,distribution:name3`` disables plugins
+  (like pytest's ``-p no:name``): they are listed with status ``disabled`` and cannot be loaded.
+  ``distribution:name`` blocks that provider only.
 
 Example:
     >>> from importlib.metadata import EntryPoint
@@ -42,6 +47,7 @@ import importlib.metadata as metadata
 import inspect
 import os
 import re
+import sys
 from dataclasses import dataclass
 from typing import Any, Iterable
 
@@ -184,8 +190,22 @@ class Registry:
                 return
         providers.append(entry)
 
-    def _is_disabled(self, kind: str, name: str) -> bool:
-        return name in self._disabled or f"{kind}:{name}" in self._disabled
+    def _is_disabled(self, kind: str, name: str, distribution: str | None = None) -> bool:
+        """Whether ``name`` is blocked (by name or kind:name), or ``distribution``'s provider of it is."""
+        if name in self._disabled or f"{kind}:{name}" in self._disabled:
+            return True
+        if distribution is None:
+            return False
+        wanted = _normalize(distribution)
+        for item in self._disabled:
+            prefix, _, blocked = item.rpartition(":")
+            if prefix and prefix not in KINDS and blocked == name and _normalize(prefix.split(":")[-1]) == wanted:
+                return True
+        return False
+
+    def _active(self, kind: str, name: str) -> list[_Entry]:
+        """The providers of ``(kind, name)`` that are not blocked."""
+        return [p for p in self._entries.get((kind, name), []) if not self._is_disabled(kind, name, p.distribution)]
 
     def entries(self, kind: str | None = None) -> list[PluginInfo]:
         """Every registered plugin (of ``kind``, if given), sorted by kind and name. Imports nothing."""
@@ -204,11 +224,16 @@ class Registry:
         return sorted(out, key=lambda p: (order.index(p.kind), p.name, p.distribution))
 
     def _status(self, entry: _Entry, providers: list[_Entry]) -> str:
-        if self._is_disabled(entry.kind, entry.name):
+        if self._is_disabled(entry.kind, entry.name, entry.distribution):
             return "disabled"
-        if len(providers) > 1:
-            others = ", ".join(p.provider for p in providers if p is not entry)
-            return f"error: name conflict: also registered by {others}"
+        active = self._active(entry.kind, entry.name)
+        if len(active) > 1:
+            first = _first_party(active)
+            if first is not None and entry is not first:
+                return f"shadowed by {first.provider}: name it {entry.distribution}:{entry.name}"
+            if first is None:
+                others = ", ".join(p.provider for p in active if p is not entry)
+                return f"error: name conflict: also registered by {others}"
         if entry.error is not None:
             return "error: " + _first_line(entry.error)
         return "ok" if entry.obj is not None else "not loaded"
@@ -219,7 +244,7 @@ class Registry:
         A name claimed by two distributions is included: using it raises the conflict error.
         """
         _check_kind(kind)
-        return sorted(n for (k, n) in self._entries if k == kind and not self._is_disabled(k, n))
+        return sorted(n for (k, n) in self._entries if k == kind and self._active(k, n))
 
     # -- loading --------------------------------------------------------------------------------
 
@@ -228,10 +253,10 @@ class Registry:
         dist_filter = None
         if ":" in name:
             dist_filter, name = name.split(":", 1)
-        providers = self._entries.get((kind, name), [])
-        if not providers:
+        if not self._entries.get((kind, name)):
             raise PluginNotFoundError(self._not_found_message(kind, name))
-        if self._is_disabled(kind, name):
+        providers = self._active(kind, name)
+        if not providers:
             raise PluginNotFoundError(f"{kind} plugin {name!r} is disabled by ${DISABLE_ENV}")
         if dist_filter is not None:
             chosen = [p for p in providers if _normalize(p.distribution) == _normalize(dist_filter)]
@@ -242,12 +267,24 @@ class Registry:
                 )
             return chosen[0]
         if len(providers) > 1:
+            first = _first_party(providers)
+            if first is not None:
+                others = ", ".join(f"{p.provider} ({p.distribution}:{name})" for p in providers if p is not first)
+                self._warn_once((kind, name), f"vrkit: warning: {kind} plugin {name!r} is vrkit's own; {others} "
+                                              f"also registers it and is reached as 'distribution:{name}'")
+                return first
             listed = " and ".join(f"{p.provider} ({p.target})" for p in providers)
             raise PluginConflictError(
-                f"{kind} plugin {name!r} is registered by {listed}; uninstall one, block it with "
-                f"${DISABLE_ENV}, or name one as 'distribution:{name}'"
+                f"{kind} plugin {name!r} is registered by {listed}; uninstall one, block one with "
+                f"${DISABLE_ENV}={providers[0].distribution}:{name}, or name one as 'distribution:{name}'"
             )
         return providers[0]
+
+    def _warn_once(self, key: tuple, message: str) -> None:
+        warned = self.__dict__.setdefault("_warned", set())
+        if key not in warned:
+            warned.add(key)
+            print(message, file=sys.stderr)
 
     def _not_found_message(self, kind: str, name: str) -> str:
         known = self.names(kind)
@@ -490,6 +527,16 @@ def _distribution_of(ep: metadata.EntryPoint) -> tuple[str, str]:
 def _first_line(err: BaseException) -> str:
     text = str(err).strip().splitlines()
     return f"{type(err).__name__}: {text[0]}" if text else type(err).__name__
+
+
+#: The distribution whose plugin names win a conflict with a third-party one.
+FIRST_PARTY = "vrkit"
+
+
+def _first_party(providers: list) -> Any:
+    """The one first-party provider among ``providers``, or None."""
+    first = [p for p in providers if _normalize(p.distribution) == FIRST_PARTY]
+    return first[0] if len(first) == 1 else None
 
 
 def _normalize(dist: str) -> str:
