@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from importlib.metadata import EntryPoint
 from pathlib import Path
@@ -406,3 +407,87 @@ def test_listing_plugins_imports_no_torch(args):
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr or "vrkit plugins imported torch"
     assert "lss" in done.stdout
+
+
+class Typed:
+    def __init__(self, frames_per_scene: int = 8, rate: float = 1.0, name: str | None = None, flag: bool = False, rig=None):
+        pass
+
+
+class SelfChecking(Typed):
+    @classmethod
+    def validate_options(cls, options):
+        if options.get("rate", 1.0) > 10:
+            raise ConfigError(f"rate must be at most 10, got {options['rate']}", key="rate")
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"frames_per_scene": "abc"}, "option 'frames_per_scene' must be int (the constructor says int); got 'abc'"),
+    ({"frames_per_scene": 2.5}, "option 'frames_per_scene' must be int"),
+    ({"flag": 1}, "option 'flag' must be bool"),
+    ({"name": 3}, "option 'name' must be str (the constructor says str | None); got 3"),
+])
+def test_option_types_are_checked_from_the_signature(options, message):
+    with pytest.raises(ConfigError, match=re.escape(message)) as info:
+        registry_module.check_options(Typed, options, plugin="datasets plugin 'typed'")
+    assert info.value.key == next(iter(options))
+
+
+def test_options_that_fit_the_signature_pass_and_plugins_may_check_their_own():
+    registry_module.check_options(Typed, {"frames_per_scene": 4, "rate": 2, "name": None, "flag": True, "rig": {"preset": "x"}})
+    registry_module.check_options(Typed, {"rate": "1e-3"})  # YAML reads 1e-3 as text
+    with pytest.raises(ConfigError, match="datasets plugin 'checked': rate must be at most 10, got 20") as info:
+        registry_module.check_options(SelfChecking, {"rate": 20}, plugin="datasets plugin 'checked'")
+    assert info.value.key == "rate"
+
+
+def test_check_one_plugin_by_name_or_kind_and_name(capsys):
+    reg = Registry([])
+    reg.register("bev_models", "boring", BoringBEVModel)
+    reg.register("synthesizers", "boring", BoringSynthesizer)
+    reg.register("datasets", "plain", BoringDataset)
+    args = argparse.Namespace(check="synthesizers:boring", json=True, kind=None)
+    assert plugins_cli.run(args, registry=reg) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [(r["kind"], r["name"], r["check"]) for r in rows] == [("synthesizers", "boring", "pass")]
+    args = argparse.Namespace(check="plain", json=True, kind=None)
+    assert plugins_cli.run(args, registry=reg) == 0
+    assert [r["name"] for r in json.loads(capsys.readouterr().out)] == ["plain"]
+    with pytest.raises(ConfigError, match="no installed plugin 'nope'; expected NAME or KIND:NAME, one of bev_models:boring"):
+        plugins_cli.run(argparse.Namespace(check="nope", json=False, kind=None), registry=reg)
+
+
+def test_disabling_one_distributions_provider_keeps_the_other(tmp_path):
+    a = fake_distribution(tmp_path / "a", "acme-a", "1.0", {"vrkit.bev_models": {"net": "vrkit.testing.boring:BoringBEVModel"}})
+    b = fake_distribution(tmp_path / "b", "acme-b", "2.0", {"vrkit.bev_models": {"net": "fixtures.lazy_plugin:LazyModel"}})
+    reg = Registry.from_paths([a, b], disabled=["acme_b:net"])
+    assert reg.names("bev_models") == ["net"]
+    assert {i.distribution: i.status for i in reg.entries()} == {"acme-a": "not loaded", "acme-b": "disabled"}
+    assert reg.get("bev_models", "net") is BoringBEVModel
+    both = Registry.from_paths([a, b], disabled=["acme-a:net", "acme-b:net"])
+    with pytest.raises(PluginNotFoundError, match="is disabled"):
+        both.get("bev_models", "net")
+    # the conflict error's hint is one that works
+    with pytest.raises(PluginConflictError, match=r"block one with \$VRKIT_DISABLE_PLUGINS=acme-a:net"):
+        Registry.from_paths([a, b], disabled=()).get("bev_models", "net")
+
+
+def test_a_third_party_lss_leaves_the_shipped_recipes_working(tmp_path, capsys):
+    """First-party names stay first-party: the plain name is vrkit's, with one warning line."""
+    from importlib import metadata
+
+    from vrkit.recipes import build_plan, load_recipe
+
+    other = fake_distribution(tmp_path / "acme", "acme-vr", "0.3", {"vrkit.bev_models": {"lss": "fixtures.lazy_plugin:LazyModel"}})
+    shipped = [ep for ep in metadata.distribution("vrkit").entry_points if ep.group.startswith("vrkit.")]
+    reg = Registry([*shipped, *metadata.distributions(path=[str(other)]).__iter__().__next__().entry_points], disabled=())
+    statuses = {(i.name, i.distribution): i.status for i in reg.entries("bev_models")}
+    assert statuses[("lss", "acme-vr")] == "shadowed by vrkit==0.2.0: name it acme-vr:lss"
+    recipe = load_recipe(Path(__file__).resolve().parents[1] / "recipes" / "pitch_sweep.yaml", registry=reg)
+    assert recipe.model.distribution == "vrkit" and recipe.model.cls.__module__.startswith("vrkit_lss")
+    assert len(build_plan(recipe)) > 0
+    reg.get("bev_models", "lss")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["vrkit: warning: bev_models plugin 'lss' is vrkit's own; acme-vr==0.3 (acme-vr:lss) also registers it "
+                   "and is reached as 'distribution:lss'"]
+    assert reg.get("bev_models", "acme-vr:lss").__name__ == "LazyModel"
