@@ -64,11 +64,31 @@ def test_visibility_filter_leaves_barely_visible_boxes_out(world):
     assert r[f"test/iou/{world.source_rig().name}"] == pytest.approx(expected, rel=1e-5)
 
 
+class TurnsNaN(ConstantModel):
+    """Finite on its first batch, NaN from then on: a training that diverges."""
+
+    def forward(self, images, intrinsics, extrinsics):
+        self.calls = getattr(self, "calls", 0) + 1
+        out = super().forward(images, intrinsics, extrinsics)
+        return out if self.calls == 1 else out * float("nan")
+
+
 def test_non_finite_loss_stops_training_naming_the_step(world):
     dm = BEVDataModule.from_adapter(world, GRID, batch_size=2)
-    task = BEVTask(ConstantModel(GRID, value=float("nan")), schedule="constant")
-    with pytest.raises(NonFiniteLossError, match=r"at step 0 .*batch 0"):
-        _trainer(max_steps=2, limit_val_batches=0).fit(task, dm)
+    task = BEVTask(TurnsNaN(GRID), schedule="constant")
+    with pytest.raises(NonFiniteLossError, match=r"at step 1 .*batch 1"):
+        _trainer(max_steps=3, limit_val_batches=0).fit(task, dm)
+
+
+def test_a_model_whose_first_batch_is_not_finite_is_named():
+    from vrkit.errors import PluginFailure
+    from vrkit.training.task import check_logits
+
+    model = ConstantModel(GRID, value=float("nan"))
+    with pytest.raises(PluginFailure, match="BEV model ConstantModel returned NaN or infinite logits on its first batch"):
+        check_logits(torch.full((2, *GRID.shape), float("nan")), model, 2)
+    with pytest.raises(PluginFailure, match=r"returned logits of shape \[1, "):
+        check_logits(torch.zeros(1, *GRID.shape), model, 2)
 
 
 def test_checkpoints_load_with_weights_only(world, tmp_path):

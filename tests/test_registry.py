@@ -341,7 +341,7 @@ def test_cli_check_shows_conformance_failure(capsys):
     reg.register("bev_models", "lazy", __import__("fixtures.lazy_plugin", fromlist=["NeedsTwo"]).NeedsTwo)
     assert plugins_cli.run(_args("--check"), registry=reg) == 1
     row = capsys.readouterr().out.splitlines()[1]
-    assert "fail: BEV model NeedsTwo should build from its example options; found TypeError" in row
+    assert "fail: BEV model NeedsTwo should build from its example options (example_options() passed to the constructor); found TypeError" in row
 
 
 def test_cli_shows_conflicts_instead_of_crashing(tmp_path, capsys):

@@ -301,7 +301,11 @@ def _cli(tmp_path, monkeypatch, capsys, plugin_kind, plugin, overrides):
     path.write_text(RECIPE.replace("grid: {x: [0, 16], y: [-8, 8]", "grid: {x: [0, 16], y: [-6, 6]"))
     capsys.readouterr()
     code = main(["run", str(path), "--out", str(tmp_path / "out"), *[a for o in overrides for a in ("--set", o)]])
-    return code, capsys.readouterr().err.strip().splitlines()
+    lines = capsys.readouterr().err.strip().splitlines()
+    # progress lines, then exactly one error line: no traceback, no Lightning dump
+    errors = [line for line in lines if not line.startswith(("[", "    ")) and "stage(s)" not in line]
+    assert not any("Traceback" in line for line in lines), lines
+    return code, errors
 
 
 def test_a_model_with_the_wrong_output_shape_is_stopped_at_its_first_batch(tmp_path, monkeypatch, capsys):

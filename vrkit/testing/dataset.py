@@ -187,13 +187,14 @@ def check_lazy_frames(plugin: Any) -> None:
     data = _make(plugin)
     split = _splits(plugin, data)[0]
     calls = []
-    original = data.frame
+    original = getattr(data, "frame", None)  # the usual reader behind frames(); not part of the interface
 
     def counting(*args, **kwargs):
         calls.append(args)
         return original(*args, **kwargs)
 
-    data.frame = counting  # an instance attribute: what frames() binds, if it reads through frame()
+    if callable(original):
+        data.frame = counting  # an instance attribute: what frames() binds, if it reads through frame()
     try:
         start = time.perf_counter()
         frames = _frames(plugin, data, split)
@@ -203,7 +204,8 @@ def check_lazy_frames(plugin: Any) -> None:
         _read(plugin, frames, 0, split)
         one_read = time.perf_counter() - start
     finally:
-        del data.frame
+        if callable(original):
+            del data.frame
     if read_calls:
         raise fail(_subject(plugin), "return frames lazily (frames() reads nothing; a frame is read when indexed, "
                    "e.g. with vrkit.LazyFrames)", f"frames() called frame() {read_calls} times")

@@ -194,8 +194,10 @@ def check_follows_rotation(plugin: Any) -> None:
     cam = frame.rig.cameras[0]
     h, w = cam.height, cam.width
     target = frame.rig.perturb(yaw=math.radians(ROTATION_YAW_DEG))
-    points = torch.tensor([[25.0, 1.5, 1.0], [25.0, -4.0, 2.0]], dtype=torch.float64)  # ego metres, far ahead
-    uv_s, _, _ = cam.project_ego(points)
+    # two spots left of centre in the first camera (a yaw to the left moves content right); for a
+    # pure rotation their depth does not matter
+    uv_s = torch.tensor([[0.3 * w, 0.45 * h], [0.5 * w, 0.6 * h]], dtype=torch.float64)
+    points = cam.unproject_ego(uv_s, torch.full((2,), 20.0, dtype=torch.float64))
     uv_t, _, _ = target.cameras[0].project_ego(points)
     v, u = torch.meshgrid(torch.arange(float(h)), torch.arange(float(w)), indexing="ij")
     spots = sum(torch.exp(-((u - float(p[0])) ** 2 + (v - float(p[1])) ** 2) / (2 * 1.2**2)) for p in uv_s)
