@@ -491,3 +491,12 @@ def test_a_third_party_lss_leaves_the_shipped_recipes_working(tmp_path, capsys):
     assert err == ["vrkit: warning: bev_models plugin 'lss' is vrkit's own; acme-vr==0.3 (acme-vr:lss) also registers it "
                    "and is reached as 'distribution:lss'"]
     assert reg.get("bev_models", "acme-vr:lss").__name__ == "LazyModel"
+
+
+def test_check_keeps_lightnings_banners_quiet(capfd):
+    import lightning as L
+
+    with plugins_cli._quiet_lightning():
+        L.Trainer(accelerator="cpu", devices=1, logger=False, enable_checkpointing=False, enable_progress_bar=False)
+    out, err = capfd.readouterr()
+    assert "GPU available" not in out + err and "Tip" not in out + err

@@ -80,6 +80,10 @@ class _quiet_lightning:
         self._warnings = warnings.catch_warnings()
         self._warnings.__enter__()
         warnings.simplefilter("ignore")
+        try:  # Lightning sets its loggers' levels when first imported: import it before quieting them
+            import lightning.pytorch  # noqa: F401
+        except ImportError:
+            pass
         self._levels = {}
         for name in ("lightning", "lightning.pytorch", "lightning.fabric", "pytorch_lightning"):
             logger = logging.getLogger(name)
