@@ -334,3 +334,65 @@ def test_an_exception_inside_a_plugin_is_one_line_and_a_log_file(tmp_path, monke
     assert "Traceback" in text and "KeyError" in text and "def forward" not in err[0]
     assert (log.stat().st_mode & 0o777) == 0o644
     assert not list((tmp_path / "out" / "stages").glob("train/*"))  # nothing half-written
+
+
+# -- the store checks what it reuses ---------------------------------------------------------------
+
+
+def _dependents(plan, stage_id):
+    out, todo = {stage_id}, [stage_id]
+    while todo:
+        current = todo.pop()
+        for s in plan:
+            if current in s.deps and s.id not in out:
+                out.add(s.id)
+                todo.append(s.id)
+    return out
+
+
+def _truncate(path):
+    path.write_bytes(path.read_bytes()[: max(1, path.stat().st_size // 2)])
+
+
+def _zero(path):
+    path.write_bytes(b"\0" * path.stat().st_size)
+
+
+def _edit_iou(path):
+    metrics = json.loads(path.read_text())
+    metrics["iou"] = 0.99
+    path.write_text(json.dumps(metrics, indent=2))
+
+
+@pytest.mark.parametrize("stage_id, name, damage", [
+    ("train/source", MODEL_FILE, _truncate),
+    ("prepare/source/train", "frames.pt", _zero),
+    ("evaluate/source/pitch-4", "metrics.json", _edit_iou),
+    ("evaluate/oracle/pitch+4", "examples.pt", lambda p: p.unlink()),
+    ("train/oracle/pitch-4", DONE, _truncate),
+], ids=["truncated-model", "zeroed-frames", "edited-metrics", "deleted-examples", "truncated-done"])
+def test_damaged_outputs_are_redone_with_what_reads_them(recipe_file, tmp_path, capsys, stage_id, name, damage):
+    out = tmp_path / "out"
+    small = ["experiments=[{kind: source}, {kind: oracle}]"]
+    _, plan = run(recipe_file, out, small)
+    clean = json.loads((out / "results.json").read_text())["results"]
+    folder = stage_folders(plan, out)[stage_id]
+    damage(folder / name)
+    capsys.readouterr()
+    summary, _ = run(recipe_file, out, small)
+    assert set(summary["ran"]) == _dependents(plan, stage_id) | {"report"}
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"vrkit: warning: {folder}: ") and err[0].endswith("running that stage again")
+    assert json.loads((out / "results.json").read_text())["results"] == clean  # the same results as a clean run
+    # and the next run trusts the redone outputs again
+    again, _ = run(recipe_file, out, small)
+    assert again["ran"] == ["report"]
+
+
+def test_done_json_records_every_output_file(recipe_file, tmp_path):
+    out = tmp_path / "out"
+    _, plan = run(recipe_file, out, ["experiments=[{kind: source}]"])
+    folder = stage_folders(plan, out)["train/source"]
+    files = json.loads((folder / DONE).read_text())["files"]
+    assert set(files) == {MODEL_FILE}
+    assert files[MODEL_FILE]["size"] == (folder / MODEL_FILE).stat().st_size and len(files[MODEL_FILE]["sha256"]) == 64

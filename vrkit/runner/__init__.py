@@ -94,7 +94,13 @@ def execute(
     todo: list[Stage] = []
     reused: list[str] = []
     for stage in plan:
-        found = None if stage.id in force else store.find(stage.key, stage.kind)
+        # A stage whose input was found damaged runs again, even if its own output looks fine.
+        stale = any(k in store.damaged for k in stage.dep_keys)
+        found = None if stage.id in force or stale else store.find(stage.key, stage.kind)
+        if (stale or stage.id in force) and stage.kind != "report":
+            if stale:
+                store.damaged.add(stage.key)
+            store.discard(stage.key, stage.kind)  # so the new output replaces it
         if stage.kind != "report" and found is not None:
             folders[stage.id] = found
             reused.append(stage.id)

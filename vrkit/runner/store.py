@@ -6,21 +6,29 @@ on a cluster share it through shared storage)::
     <out>/stages/<kind>/<slug>-<key>/     one finished stage: its files and ``done.json``
     <out>/stages/<kind>/.tmp-<slug>-<key>-<pid>-<n>/   a stage being written
 
-A stage is written into a temporary sibling folder; ``done.json`` (id, key, timing, summary) is
-written last and the folder is then renamed into place, which is atomic on POSIX. A folder
-without ``done.json`` is never trusted, so an interrupted run (Ctrl-C, a killed process, a full
-disk) leaves only a ``.tmp-*`` folder that the next run removes and redoes. Keys come from the
-plan (:func:`vrkit.recipes.build_plan`): a stage is reused exactly when everything it depends on
-is unchanged.
+A stage is written into a temporary sibling folder; ``done.json`` (id, key, timing, summary and
+the size and SHA-256 of every output file) is written last and the folder is then renamed into
+place, which is atomic on POSIX. A folder without ``done.json`` is never trusted, so an
+interrupted run (Ctrl-C, a killed process, a full disk) leaves only a ``.tmp-*`` folder that the
+next run removes and redoes. Keys come from the plan (:func:`vrkit.recipes.build_plan`): a stage
+is reused exactly when everything it depends on is unchanged.
+
+Reuse is checked: a finished folder whose ``done.json`` cannot be read, or one of whose files is
+missing or differs from the size and hash ``done.json`` recorded (truncated by a full disk,
+zeroed, hand-edited), is reported in one line and removed, and the stage runs again, as do the
+stages that read it (:attr:`StageStore.damaged`). Hashes are computed once per file state: a file
+whose size and modification time are unchanged since it was last verified is not read again.
 """
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import json
 import os
 import re
 import shutil
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -51,11 +59,40 @@ def os_error(err: OSError, where: Path | str) -> OutputError:
     return OutputError(f"cannot write {where}: {reason}; earlier outputs are intact")
 
 
-class StageStore:
-    """Finished stage outputs under ``root`` (``<out>/stages``), found by stage key."""
+#: (path, size, mtime_ns) of files whose hash matched, so reuse does not read them twice.
+_VERIFIED: set[tuple[str, int, int]] = set()
 
-    def __init__(self, root: str | os.PathLike):
+
+def file_digest(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def manifest(folder: Path) -> dict[str, dict[str, Any]]:
+    """``{relative path: {"size", "sha256"}}`` of every file under ``folder`` but ``done.json``."""
+    out = {}
+    for path in sorted(folder.rglob("*")):
+        if path.is_file() and path.name != DONE:
+            stat = path.stat()
+            out[path.relative_to(folder).as_posix()] = {"size": stat.st_size, "sha256": file_digest(path)}
+            _VERIFIED.add((str(path), stat.st_size, stat.st_mtime_ns))
+    return out
+
+
+class StageStore:
+    """Finished stage outputs under ``root`` (``<out>/stages``), found by stage key.
+
+    ``damaged`` holds the keys of finished folders that failed their check in this store's
+    lifetime (and were removed): the executor reruns their dependents too.
+    """
+
+    def __init__(self, root: str | os.PathLike, *, warn=None):
         self.root = Path(root)
+        self.damaged: set[str] = set()
+        self._warn = warn or (lambda line: print(line, file=sys.stderr))
 
     def folder(self, kind: str, stage_id: str, key: str) -> Path:
         return self.root / kind / f"{slug(stage_id)}-{key}"
@@ -67,7 +104,47 @@ class StageStore:
         pattern = f"{kind or '*'}/*-{key}"
         for path in sorted(self.root.glob(pattern)):
             if not path.name.startswith(".") and (path / DONE).is_file():
-                return path
+                problem = self.check(path)
+                if problem is None:
+                    return path
+                self.damaged.add(key)
+                self._warn(f"vrkit: warning: {path}: {problem}; running that stage again")
+                shutil.rmtree(path, ignore_errors=True)
+        return None
+
+    def discard(self, key: str, kind: str) -> None:
+        """Remove the finished folders of ``key``: the stage is about to be redone."""
+        if self.root.is_dir():
+            for path in self.root.glob(f"{kind}/*-{key}"):
+                if not path.name.startswith("."):
+                    shutil.rmtree(path, ignore_errors=True)
+
+    def check(self, folder: Path) -> str | None:
+        """Why the finished ``folder`` cannot be reused, or None when every file is as recorded."""
+        try:
+            record = json.loads((folder / DONE).read_text())
+        except (OSError, ValueError) as err:
+            return f"{DONE} cannot be read ({type(err).__name__})"
+        files = record.get("files") if isinstance(record, dict) else None
+        if not isinstance(files, dict):
+            return f"{DONE} lists no output files"
+        for name, want in files.items():
+            path = folder / name
+            try:
+                stat = path.stat()
+            except OSError:
+                return f"{name} is missing"
+            if stat.st_size != want.get("size"):
+                return f"{name} has {stat.st_size} bytes, {DONE} recorded {want.get('size')}"
+            state = (str(path), stat.st_size, stat.st_mtime_ns)
+            if state in _VERIFIED:
+                continue
+            try:
+                if file_digest(path) != want.get("sha256"):
+                    return f"{name} differs from what {DONE} recorded (SHA-256)"
+            except OSError as err:
+                return f"{name} cannot be read ({err.strerror})"
+            _VERIFIED.add(state)
         return None
 
     def done(self, folder: Path) -> dict[str, Any]:
@@ -87,7 +164,8 @@ class StageStore:
         """Write ``done.json`` into ``tmp`` and move it into place; return the final folder."""
         final = self.folder(kind, stage_id, key)
         try:
-            atomic_write_text(tmp / DONE, json.dumps({"id": stage_id, "kind": kind, "key": key, **record}, indent=2))
+            files = manifest(tmp)
+            atomic_write_text(tmp / DONE, json.dumps({"id": stage_id, "kind": kind, "key": key, **record, "files": files}, indent=2))
             if final.is_dir() and not (final / DONE).is_file():  # debris without a marker is never trusted
                 shutil.rmtree(final)
             os.rename(tmp, final)
