@@ -314,6 +314,8 @@ def test_a_model_with_the_wrong_output_shape_is_stopped_at_its_first_batch(tmp_p
     assert code == 2 and len(err) == 1
     assert err[0].startswith("vrkit: error: stage train/source: BEV model TransposedModel returned logits of shape [2, 1, 12, 16] "
                              "for a batch of 2; expected [B, C, X, Y] = [2, 1, 16, 12]")
+    log = tmp_path / "out" / "logs" / "train-source.log"
+    assert err[0].endswith(f"(full traceback in {log})") and "check_logits" in log.read_text()
 
 
 def test_synthesized_images_outside_the_unit_range_are_refused(tmp_path, monkeypatch, capsys):
@@ -321,7 +323,8 @@ def test_synthesized_images_outside_the_unit_range_are_refused(tmp_path, monkeyp
                      ["synthesizers={odd: {name: odd}}", "experiments=[{kind: nvs, synthesizer: odd, fractions: [0.5]}]"])
     assert code == 2 and len(err) == 1
     assert err[0].startswith("vrkit: error: stage transform/odd/pitch-4/0.5: synthesizer 'odd' (source frame")
-    assert "returned images with values in [0.1, " in err[0] and err[0].endswith("expected [0, 1]")
+    assert "returned images with values in [0.1, " in err[0] and "expected [0, 1] (full traceback in " in err[0]
+    assert list((tmp_path / "out" / "logs").glob("transform-*.log"))
 
 
 def test_an_exception_inside_a_plugin_is_one_line_and_a_log_file(tmp_path, monkeypatch, capsys):

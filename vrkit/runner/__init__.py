@@ -148,7 +148,7 @@ def execute(
             raise os_error(err, tmp.parent) from None
         except PluginFailure as err:
             store.abort(tmp)
-            raise PluginFailure(f"stage {stage.id}: {err}") from None
+            raise PluginFailure(f"stage {stage.id}: {err} ({_write_log(out, stage, err)})") from None
         except VrkitError:
             store.abort(tmp)
             raise
@@ -189,9 +189,6 @@ def _failure(recipe: Recipe, stage: Stage, err: Exception, out: Path) -> PluginF
     the plugin's frames is in the traceback), with the traceback written to ``<out>/logs/``."""
     import traceback
 
-    from vrkit.cache import atomic_write_text
-    from vrkit.runner.store import slug
-
     ref = _stage_plugin(recipe, stage)
     frames = traceback.extract_tb(err.__traceback__)
     culprit = "vrkit"
@@ -199,17 +196,26 @@ def _failure(recipe: Recipe, stage: Stage, err: Exception, out: Path) -> PluginF
         package = Path(sys.modules[ref.cls.__module__].__file__ or "").parent if ref.cls.__module__ in sys.modules else None
         inside = [f for f in frames if package is not None and Path(f.filename).is_relative_to(package)]
         culprit = f"{ref.kind} plugin {ref.name!r}" + (f" ({Path(inside[-1].filename).name}:{inside[-1].lineno})" if inside else "")
+    message = " ".join(str(err).split()) or "(no message)"
+    return PluginFailure(f"stage {stage.id}: {culprit} raised {type(err).__name__}: {message} ({_write_log(out, stage, err)})")
+
+
+def _write_log(out: Path, stage: Stage, err: BaseException) -> str:
+    """Write ``err``'s traceback to ``<out>/logs/<kind>-<stage>.log``; return where, for the message."""
+    import traceback
+
+    from vrkit.cache import atomic_write_text
+    from vrkit.runner.store import slug
+
     log = out / LOGS_DIR / f"{stage.kind}-{slug(stage.id)}.log"
     text = "".join(traceback.format_exception(type(err), err, err.__traceback__))
     try:
         log.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(log, f"stage {stage.id} ({stage.kind}, key {stage.key})\n{text}")
         os.chmod(log, 0o644)
-        where = f"full traceback in {log}"
     except OSError:
-        where = "the traceback could not be written to the output folder"
-    message = " ".join(str(err).split()) or "(no message)"
-    return PluginFailure(f"stage {stage.id}: {culprit} raised {type(err).__name__}: {message} ({where})")
+        return "the traceback could not be written to the output folder"
+    return f"full traceback in {log}"
 
 
 def _plain(value: Any) -> Any:
