@@ -214,3 +214,35 @@ def test_geom_subsets_carry_their_own_materials():
     centres = obj.mesh.vertices[obj.mesh.faces].mean(1)
     np.testing.assert_allclose(colours[centres[:, 0] < 1.5], [[0, 1, 0]] * 2)
     np.testing.assert_allclose(colours[centres[:, 0] > 1.5], [[1, 0, 0]] * 2)
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("upAxis", "X", "upAxis must be Y or Z (USD allows no other), got 'X'"),
+    ("metersPerUnit", -1.0, "metersPerUnit must be a positive number, got -1.0"),
+    ("metersPerUnit", 0.0, "metersPerUnit must be a positive number, got 0.0"),
+    ("metersPerUnit", float("nan"), "metersPerUnit must be a positive number, got nan"),
+])
+def test_stage_units_and_axes_outside_the_standard_are_refused(tmp_path, key, value, message):
+    from pxr import Usd
+
+    path = write_example_stage(tmp_path / "s.usda", units=1.0, up="Z", camera=preset("nuscenes_front").resized(48, 27).cameras[0])
+    stage = Usd.Stage.Open(str(path))
+    stage.SetMetadata(key, value)
+    stage.GetRootLayer().Save()
+    with pytest.raises(DataError) as info:
+        read_stage(path)
+    assert str(info.value) == f"{path}: {message}"
+
+
+def test_an_authored_focal_length_of_zero_is_refused_not_replaced():
+    from pxr import UsdGeom
+
+    a = StageAuthor(meters_per_unit=1.0, up_axis="Z")
+    cam = UsdGeom.Camera.Define(a.stage, "/World/cam")
+    cam.CreateFocalLengthAttr(0.0)
+    with pytest.raises(DataError, match="focalLength and apertures must be positive, got 0.0"):
+        camera_model(cam.GetPrim(), 320)
+    cam.CreateFocalLengthAttr(18.0)
+    cam.CreateHorizontalApertureAttr(0.0)
+    with pytest.raises(DataError, match="got 18.0, 0.0"):
+        camera_model(cam.GetPrim(), 320)

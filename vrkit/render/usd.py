@@ -120,6 +120,11 @@ def _stage_to_world(stage) -> tuple[np.ndarray, float, str]:
 
     mpu = float(UsdGeom.GetStageMetersPerUnit(stage)) if UsdGeom.StageHasAuthoredMetersPerUnit(stage) else 0.01
     up = str(UsdGeom.GetStageUpAxis(stage)) or "Y"
+    where = stage.GetRootLayer().identifier
+    if not (math.isfinite(mpu) and mpu > 0):
+        raise DataError(f"{where}: metersPerUnit must be a positive number, got {mpu}")
+    if up.upper() not in ("Y", "Z"):
+        raise DataError(f"{where}: upAxis must be Y or Z (USD allows no other), got {up!r}")
     c = np.diag([mpu, mpu, mpu, 1.0])
     if up.upper() == "Y":
         rx = np.array([[1, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
@@ -602,12 +607,16 @@ def camera_model(prim, width: int | None = None):
         raise DataError(f"{path}: camera projection {projection!r} is not supported (pinhole or fisheyePolynomial)")
     if str(cam.GetProjectionAttr().Get() or "perspective") != "perspective":
         raise DataError(f"{path}: only perspective cameras are supported")
-    f = float(cam.GetFocalLengthAttr().Get() or 50.0)
-    hap = float(cam.GetHorizontalApertureAttr().Get() or 20.955)
-    vap = float(cam.GetVerticalApertureAttr().Get() or 15.2908)
-    hoff = float(cam.GetHorizontalApertureOffsetAttr().Get() or 0.0)
-    voff = float(cam.GetVerticalApertureOffsetAttr().Get() or 0.0)
-    if f <= 0 or hap <= 0 or vap <= 0:
+    def authored(attr, default: float) -> float:  # an authored 0 stays 0 (and is refused), unlike `or default`
+        value = attr.Get()
+        return default if value is None else float(value)
+
+    f = authored(cam.GetFocalLengthAttr(), 50.0)
+    hap = authored(cam.GetHorizontalApertureAttr(), 20.955)
+    vap = authored(cam.GetVerticalApertureAttr(), 15.2908)
+    hoff = authored(cam.GetHorizontalApertureOffsetAttr(), 0.0)
+    voff = authored(cam.GetVerticalApertureOffsetAttr(), 0.0)
+    if not (f > 0 and hap > 0 and vap > 0):  # also refuses NaN
         raise DataError(f"{path}: focalLength and apertures must be positive, got {f}, {hap}, {vap}")
     w = int(width or 352)
     h = max(1, int(round(w * vap / hap)))
