@@ -17,7 +17,6 @@ import base64
 import datetime as _dt
 import html
 import json
-import os
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -105,14 +104,10 @@ def plot_series(rows: list[dict], delta: str) -> dict[str, list[tuple[float, ...
 
 
 def _write(path: Path, data: str | bytes) -> None:
-    """Atomic write, then the usual permissions (temporary files are created private)."""
     if isinstance(data, str):
         atomic_write_text(path, data)
     else:
         atomic_write_bytes(path, data)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, 0o666 & ~umask)
 
 
 def _b64(data: bytes) -> str:

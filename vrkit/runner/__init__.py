@@ -212,7 +212,6 @@ def _write_log(out: Path, stage: Stage, err: BaseException) -> str:
     try:
         log.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(log, f"stage {stage.id} ({stage.kind}, key {stage.key})\n{text}")
-        os.chmod(log, 0o644)
     except OSError:
         return "the traceback could not be written to the output folder"
     return f"full traceback in {log}"
