@@ -418,3 +418,37 @@ def test_trainer_keys_read_without_importing_lightning_match_its_signature():
     lightning = pytest.importorskip("lightning")
     expected = [n for n in inspect.signature(lightning.Trainer.__init__).parameters if n != "self"]
     assert list(trainer_parameters()) == expected
+
+
+def test_a_recipe_or_rig_file_that_is_not_utf8_is_one_line(tmp_path):
+    from vrkit.rig import RigSpec
+
+    recipe = tmp_path / "latin1.yaml"
+    recipe.write_bytes("name: caf\xe9\n".encode("latin-1"))
+    with pytest.raises(ConfigError) as info:
+        load_recipe(recipe)
+    assert str(info.value) == f"{recipe}: not a UTF-8 text file (byte 9 is b'\\xe9'); recipes are UTF-8 YAML"
+    rig = tmp_path / "rig.yaml"
+    rig.write_bytes(b"\xff\xfe name: x\n")
+    with pytest.raises(ConfigError, match=r"rig.yaml: not a UTF-8 text file \(byte 0 is b'\\xff'\); rig files are UTF-8 YAML"):
+        RigSpec.load(rig)
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("trainer.accelerator=gpus", "trainer.accelerator: expected one of auto, cpu, gpu, cuda, mps, tpu, xla, hpu, got 'gpus'"),
+    ("trainer.precision=33", "trainer.precision: expected one of 64-true, 32-true, 16-true, 16-mixed, bf16-true, bf16-mixed (Lightning's names), got 33"),
+    ("trainer.devices=0", "trainer.devices: expected 'auto', a count >= 1 (or -1 for all), or device indices like [0, 1], got 0"),
+    ("trainer.devices=two", "got 'two'"),
+])
+def test_trainer_values_lightning_would_refuse_are_refused_at_plan_time(setting, message):
+    recipe = Path(__file__).resolve().parents[1] / "recipes" / "smoke.yaml"
+    with pytest.raises(ConfigError, match=re_escape(message)):
+        load_recipe(recipe, [setting])
+    for fine in ("trainer.devices=[0, 1]", "trainer.devices=-1", "trainer.precision=bf16-mixed", "trainer.accelerator=GPU"):
+        load_recipe(recipe, [fine])
+
+
+def re_escape(text):
+    import re
+
+    return re.escape(text)

@@ -110,7 +110,10 @@ def read_recipe(path: str | Path, overrides: Sequence[str] = ()) -> tuple[dict, 
 def _read_yaml(path: Path, parent: tuple[Path, ...]) -> dict:
     where = str(parent[-1]) if parent else None
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"not a UTF-8 text file (byte {err.start} is {err.object[err.start:err.start + 1]!r}); "
+                          "recipes are UTF-8 YAML", file=str(path)) from None
     except OSError as err:
         if parent:
             raise ConfigError(f"cannot read included file {str(path)!r}: {err.strerror}", file=where, key="include") from err
@@ -679,7 +682,31 @@ def trainer_parameters() -> tuple[str, ...] | None:
 _OWNED_BY_TRAIN = {"max_steps": "train.max_steps", "gradient_clip_val": "train.gradient_clip_val"}
 
 
+_ACCELERATORS = ("auto", "cpu", "gpu", "cuda", "mps", "tpu", "xla", "hpu")
+_PRECISIONS = ("64-true", "32-true", "16-true", "16-mixed", "bf16-true", "bf16-mixed", "transformer-engine",
+               "transformer-engine-float16", "64", "32", "16", "bf16")
+
+
+def _check_trainer_values(trainer: dict, ctx: Context) -> None:
+    """What Lightning would refuse only after the data stages have run: refused at plan time."""
+    acc = trainer.get("accelerator")
+    if acc is not None and not (isinstance(acc, str) and acc.lower() in _ACCELERATORS):
+        raise ctx.error(("trainer", "accelerator"), f"expected one of {', '.join(_ACCELERATORS)}, got {acc!r}")
+    prec = trainer.get("precision")
+    if prec is not None and str(prec) not in _PRECISIONS:
+        raise ctx.error(("trainer", "precision"), f"expected one of {', '.join(_PRECISIONS[:6])} (Lightning's names), got {prec!r}")
+    dev = trainer.get("devices")
+    if dev is None or dev == "auto":
+        return
+    ok = (isinstance(dev, int) and not isinstance(dev, bool) and (dev >= 1 or dev == -1)) or (
+        isinstance(dev, list) and dev and all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in dev)) or (
+        isinstance(dev, str) and all(part.strip().isdigit() for part in dev.split(",") if part.strip()) and dev.strip(", "))
+    if not ok:
+        raise ctx.error(("trainer", "devices"), f"expected 'auto', a count >= 1 (or -1 for all), or device indices like [0, 1], got {dev!r}")
+
+
 def _check_trainer(trainer: dict, ctx: Context) -> None:
+    _check_trainer_values(trainer, ctx)
     for key in trainer:
         if key in _OWNED_BY_TRAIN:
             raise ctx.error(("trainer", key), f"set {_OWNED_BY_TRAIN[key]} instead; the trainer block must not repeat it")

@@ -247,7 +247,10 @@ class RigSpec:
         """Read a rig YAML file (``yaml.safe_load``)."""
         path = Path(path)
         try:
-            text = path.read_text()
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError as err:
+            raise ConfigError(f"not a UTF-8 text file (byte {err.start} is {err.object[err.start:err.start + 1]!r}); "
+                              "rig files are UTF-8 YAML", file=str(path)) from None
         except OSError as err:
             raise ConfigError(f"cannot read rig file: {err.strerror or err}", file=str(path)) from None
         try:
