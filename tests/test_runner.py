@@ -399,3 +399,22 @@ def test_done_json_records_every_output_file(recipe_file, tmp_path):
     files = json.loads((folder / DONE).read_text())["files"]
     assert set(files) == {MODEL_FILE}
     assert files[MODEL_FILE]["size"] == (folder / MODEL_FILE).stat().st_size and len(files[MODEL_FILE]["sha256"]) == 64
+
+
+def test_a_folder_holding_other_files_is_not_a_run_folder(recipe_file, tmp_path):
+    home = tmp_path / "home"
+    home.mkdir()
+    (home / "thesis.tex").write_text("mine")
+    with pytest.raises(ConfigError) as info:
+        run(recipe_file, home)
+    assert str(info.value) == (f"outputs.dir: output folder {home} holds files vrkit did not write ('thesis.tex'); "
+                               "use an empty folder or an earlier run's folder")
+    assert sorted(p.name for p in home.iterdir()) == ["thesis.tex"]
+
+
+def test_a_refused_only_leaves_no_output_folder(recipe_file, tmp_path):
+    recipe, plan = load(recipe_file)
+    out = tmp_path / "never"
+    with pytest.raises(ConfigError, match="is not finished"):
+        execute(plan.select("train/source"), recipe, out, quiet=True)
+    assert not out.exists()

@@ -49,6 +49,22 @@ def stage_folders(plan: Plan, out_dir: str | os.PathLike) -> dict[str, Path | No
     return {s.id: store.find(s.key, s.kind) for s in plan}
 
 
+#: What a run folder holds; a folder with anything else is not vrkit's to write into.
+RUN_FOLDER_ENTRIES = {STAGES_DIR, "logs", "plots", "examples", "results.csv", "results.json", "report.md", "report.html"}
+
+
+def _check_run_folder(out: Path) -> None:
+    """Refuse an output folder that holds files vrkit did not write (``--out /``, a home folder)."""
+    if not out.is_dir():
+        return
+    foreign = sorted(p.name for p in out.iterdir()
+                     if p.name not in RUN_FOLDER_ENTRIES and not (p.name.startswith(".") and p.name.endswith(".tmp")))
+    if foreign:
+        shown = ", ".join(repr(n) for n in foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
+        raise ConfigError(f"output folder {out} holds files vrkit did not write ({shown}); use an empty folder or "
+                          "an earlier run's folder", key="outputs.dir")
+
+
 def _check_writable(out: Path) -> None:
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -87,7 +103,7 @@ def execute(
         VrkitError: from a stage (unrenderable rig, empty split, ...), with one line.
     """
     out = Path(out_dir)
-    _check_writable(out)
+    _check_run_folder(out)
     store = StageStore(out / STAGES_DIR)
     store.clean_stale()
     folders: dict[str, Path] = {}
@@ -122,6 +138,7 @@ def execute(
                 )
             folders[dep] = found
 
+    _check_writable(out)  # only now: a refused --only must leave no empty output folder behind
     progress = Progress([s.kind for s in todo], stream=stream, quiet=quiet)
     if reused and not quiet:
         progress._print(f"{len(reused)} of {len(plan)} stages already done in {out / STAGES_DIR}; {len(todo)} to run")
