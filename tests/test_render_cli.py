@@ -46,3 +46,14 @@ def test_bad_scene_is_one_line(tmp_path, capsys):
     assert main(["render", "procedural:tow=1", "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and "missing.usd" in err[0] and "procedural:town=N" in err[1]
+
+
+def test_frames_that_select_nothing_are_an_error_not_zero_frames_written(tmp_path, capsys):
+    stage = write_example_stage(tmp_path / "s.usda")
+    assert main(["render", str(stage), "--frames", "500:600", "--size", "64x36", "--out", str(tmp_path / "o")]) == 2
+    assert main(["render", "procedural:town=1,frames=-2", "--out", str(tmp_path / "p")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2
+    assert err[0].startswith("vrkit: error: --frames: --frames '500:600' selects no frame of the ")
+    assert err[1] == "vrkit: error: SCENE: frames must be positive, got '-2'"
+    assert not (tmp_path / "o").exists() and not (tmp_path / "p").exists()

@@ -48,6 +48,8 @@ def _procedural(text: str, rig_arg, size, lidar: bool):
             spec[names[key]] = float(value) if key == "fps" else int(value)
         except ValueError:
             raise ConfigError(f"{key} must be a number, got {value!r}", key="SCENE") from None
+        if key in ("frames", "blocks", "fps") and not spec[names[key]] > 0:
+            raise ConfigError(f"{key} must be positive, got {value!r}", key="SCENE")
     kw = {"rig": rig_arg or "nuscenes_front", "lidar": lidar}
     if size:
         kw["image_size"] = size
@@ -84,6 +86,9 @@ def run(args: argparse.Namespace) -> int:
         indices = range(len(frames))[slice(*parts)]
     except (ValueError, TypeError):
         raise ConfigError(f"expected --frames A:B with integers, got {args.frames!r}", key="--frames") from None
+    if len(indices) == 0:
+        raise ConfigError(f"--frames {args.frames!r} selects no frame of the {len(frames)} the scene has "
+                          f"(0:{len(frames)})", key="--frames")
     grid = BEVGrid()
     out = Path(args.out)
     for k in tqdm(indices, desc="render", unit="frame"):
