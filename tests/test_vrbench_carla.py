@@ -295,3 +295,15 @@ def test_paper_recipe_runs_source_and_oracles_on_a_tiny_tree(tmp_path, one_torch
     rows = json.loads((tmp_path / "out" / "results.json").read_text())["results"]
     assert {(r["kind"], r["rig"]) for r in rows} == {("source", "source"), ("source", "pitch-4"), ("source", "height15"),
                                                    ("oracle", "pitch-4"), ("oracle", "height15")}
+
+
+def test_a_non_finite_box_names_the_file_and_the_frame(tmp_path):
+    root = write_carla_tree(tmp_path / "nan", viewpoints=("pitch0",), frames=2)
+    (info,) = sorted(root.rglob("town03/**/info.json"))
+    data = json.loads(info.read_text())
+    boxes = data["boxes"]
+    frame = next(k for k, v in (enumerate(boxes) if isinstance(boxes, list) else boxes.items()) if v)
+    boxes[frame][0][0][0] = float("nan")  # json writes NaN, as numpy-made files do
+    info.write_text(json.dumps(data))
+    with pytest.raises(DataError, match=rf"info.json: boxes\[{frame}\]: box 0 has a non-finite corner; expected numbers"):
+        carla_mod.read_boxes(info)

@@ -174,3 +174,22 @@ def test_bad_folders_and_files(tmp_path):
     root = write_drivesim_tree(tmp_path / "d", indices=(0,), frames=1)
     with pytest.raises(DataError, match="rig has no sensor 'camera:rear'"):
         VRBenchAdapter(root=root, sensor="camera:rear").viewpoints()
+
+
+def test_a_nan_orientation_is_refused_naming_the_label(tmp_path):
+    import json
+    import warnings
+
+    root = write_drivesim_tree(tmp_path / "nan", indices=(0,), frames=1)
+    (path,) = sorted((root / "sql_template" / "features" / SESSION).rglob("00000.json"))
+    items = json.loads(path.read_text())
+    data = json.loads(items[0]["data"])
+    cuboid = next(a["cuboid3d"] for a in data["shape2d"]["attributes"] if a["name"] == "cuboid3d_rig")
+    cuboid["orientation"]["x"] = float("nan")
+    items[0]["data"] = json.dumps(data)
+    path.write_text(json.dumps(items))
+    data_set = VRBenchAdapter(root=root)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # refused, not dropped with a RuntimeWarning
+        with pytest.raises(DataError, match=r"00000.json: label 0: cuboid3d_rig center, dimensions and orientation must be finite"):
+            data_set.frames("test")[0]

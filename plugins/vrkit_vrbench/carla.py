@@ -161,7 +161,11 @@ def _boxes_cached(path: str, mtime_ns: int) -> dict[int, np.ndarray]:
             arr = np.asarray(value, dtype=np.float64)
         except (TypeError, ValueError):
             raise DataError(f"{path}: boxes[{frame}]: expected a list of 8-corner boxes of numbers") from None
-        out[int(frame)] = _corner_array(arr, f"{path}: boxes[{frame}]")
+        corners = _corner_array(arr, f"{path}: boxes[{frame}]")
+        bad = np.flatnonzero(~np.isfinite(corners).all(axis=(1, 2)))
+        if len(bad):
+            raise DataError(f"{path}: boxes[{frame}]: box {int(bad[0])} has a non-finite corner; expected numbers")
+        out[int(frame)] = corners
     return out
 
 

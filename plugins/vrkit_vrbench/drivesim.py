@@ -257,6 +257,9 @@ def read_labels(
             o = [float(cuboid["orientation"][a]) for a in "xyz"]
         except (KeyError, TypeError, ValueError):
             raise DataError(f"{path}: label {k}: cuboid3d_rig needs center, dimensions and orientation x, y, z") from None
+        if not all(math.isfinite(v) for v in (*c, *d, *o)):
+            raise DataError(f"{path}: label {k}: cuboid3d_rig center, dimensions and orientation must be finite numbers, "
+                            f"got center {c}, dimensions {d}, orientation {o}")
         yaw, pitch, roll = (o[0], o[1], o[2]) if orientation == "released" else (o[2], o[1], o[0])
         centers.append(c)
         sizes.append(d)
