@@ -46,8 +46,11 @@ def rectification_maps(
     Convention:
         Pixel centres are at integer coordinates, so the geometric image centre is
         ``((W - 1) / 2, (H - 1) / 2)``; the principal point ``(W / 2, H / 2)`` lies half a pixel
-        right of and below it. That is the choice of the DRIVE Sim rectification the paper's data
-        used (``cx = W / 2``), kept so rectified images line up with it pixel for pixel.
+        right of and below it. That is the principal point the DRIVE Sim rectification of the
+        paper's data uses (``cx = W / 2``). The images do not line up with the release's
+        rectified ones pixel for pixel: an independent comparison measured an offset of 0.375 px,
+        whose cause (the two codes' pixel-centre conventions on the f-theta side, most likely)
+        is not resolved here.
     """
     if isinstance(fov_deg, bool) or not (isinstance(fov_deg, numbers.Real) and 0 < fov_deg < 180):
         raise RigError(f"camera {camera.name}: rectified field of view must be in (0, 180) degrees, got {fov_deg!r}")
