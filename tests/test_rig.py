@@ -371,3 +371,19 @@ def test_extrinsics_of_yawed_preset_match_rotation():
     cam = preset("nuscenes_6cam").camera("CAM_FRONT_RIGHT")
     assert np.allclose(cam.sensor_to_ego[:3, :3], rotation_z(-55 * DEG) @ OPENCV_TO_EGO, atol=1e-12)
     assert np.allclose(cam.ego_to_sensor @ cam.sensor_to_ego, np.eye(4), atol=1e-12)
+
+
+def test_a_camera_below_the_ground_or_tipped_over_is_refused():
+    import math
+
+    from vrkit.errors import RigError
+    from vrkit.rig import preset
+
+    rig = preset("nuscenes_front")
+    with pytest.raises(RigError, match=r"height change -5 m puts camera CAM_FRONT below the ground \(z = -3.49 m in the ego frame\)"):
+        rig.perturb(height=-5.0)
+    with pytest.raises(RigError, match=r"pitch change of \+100.0 deg is beyond ±90 deg"):
+        rig.perturb(pitch=math.radians(100))
+    with pytest.raises(RigError, match=r"pitch change of -95.0 deg"):
+        rig.perturb(pitch=math.radians(-50)).perturb(pitch=math.radians(-45))
+    rig.perturb(height=-1.0, pitch=math.radians(89))  # still above the ground, still looking ahead

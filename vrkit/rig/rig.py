@@ -194,7 +194,14 @@ class RigSpec:
         for key, value in step.items():
             if not math.isfinite(float(value)):
                 raise RigError(f"rig {self.name}: perturbation {key} must be finite, got {value}")
+        pitch_total = self.deltas.get("pitch", 0.0) + float(pitch)
+        if abs(pitch_total) > math.pi / 2:  # a camera tipped over is not a rig change
+            raise RigError(f"rig {self.name}: pitch change of {math.degrees(pitch_total):+.1f} deg is beyond ±90 deg")
         cameras = tuple(c.perturbed(**step) for c in self.cameras)
+        for before, after in zip(self.cameras, cameras):
+            if before.position[2] >= 0 > after.position[2]:
+                raise RigError(f"rig {self.name}: height change {float(step['height']):+g} m puts camera {after.name} "
+                               f"below the ground (z = {after.position[2]:.2f} m in the ego frame)")
         total = {k: self.deltas.get(k, 0.0) + float(step[k]) for k in DELTA_NAMES}
         total = {k: v for k, v in total.items() if v != 0.0}
         if name is None:
