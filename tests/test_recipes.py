@@ -452,3 +452,15 @@ def re_escape(text):
     import re
 
     return re.escape(text)
+
+
+def test_sizes_that_cannot_fit_in_memory_are_refused_with_the_estimate():
+    recipe = Path(__file__).resolve().parents[1] / "recipes" / "smoke.yaml"
+    with pytest.raises(ConfigError, match=r"grid.resolution: 250000 M cells per map \(931.3 GiB per float32 label map\)"):
+        load_recipe(recipe, ["grid.resolution=0.0001"])
+    with pytest.raises(ConfigError, match=r"rigs.source: camera 'CAM_FRONT' of rig 'nuscenes_front' is 100000x100000, 10000 M pixels"):
+        load_recipe(recipe, ["rigs.source={preset: nuscenes_front, resize: [100000, 100000]}"])
+    from vrkit.cli.rig import parse_size
+
+    with pytest.raises(ConfigError, match=r"--size: 100000x100000 is 10000 M pixels per image \(112 GiB as float RGB\)"):
+        parse_size("100000x100000")

@@ -324,6 +324,11 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
         cfg["outputs"]["dir"] = str(Path("runs") / cfg["name"])
 
     source, targets = _build_rigs(cfg["rigs"], ctx)
+    for rig, where in [(source, ("rigs", "source"))] + [(t, ("rigs",)) for t in targets]:
+        for cam in rig.cameras:
+            if cam.width * cam.height > MAX_IMAGE_PIXELS:
+                raise ctx.error(where, f"camera {cam.name!r} of rig {rig.name!r} is {cam.width}x{cam.height}, "
+                                f"{cam.width * cam.height / 1e6:.0f} M pixels; vrkit takes at most {MAX_IMAGE_PIXELS / 1e6:.0f} M")
     grid = _build_grid(cfg["grid"], ctx)
 
     data = cfg["data"]
@@ -523,7 +528,21 @@ def _build_rigs(cfg: dict, ctx: Context) -> tuple[Any, list]:
     return source, targets
 
 
+#: Pixels per camera image beyond which a rig is refused up front (an 8K frame is 33 M).
+MAX_IMAGE_PIXELS = 64_000_000
+#: BEV cells beyond which a grid is refused up front (the paper's 200 x 200 is 40 k).
+MAX_GRID_CELLS = 16_000_000
+
+
 def _build_grid(cfg: dict, ctx: Context) -> BEVGrid:
+    try:
+        (x0, x1), (y0, y1), res = cfg["x"], cfg["y"], float(cfg["resolution"])
+        cells = abs(x1 - x0) / res * abs(y1 - y0) / res if res > 0 else 0
+    except (TypeError, ValueError):
+        cells = 0
+    if cells > MAX_GRID_CELLS:
+        raise ctx.error(("grid", "resolution"), f"{cells / 1e6:.0f} M cells per map ({cells * 4 / 2**30:.1f} GiB per "
+                        f"float32 label map); vrkit takes at most {MAX_GRID_CELLS / 1e6:.0f} M (grid.resolution is the cell size in metres)")
     try:
         return BEVGrid(x=tuple(cfg["x"]), y=tuple(cfg["y"]), resolution=cfg["resolution"], classes=cfg["classes"])
     except ConfigError as err:
