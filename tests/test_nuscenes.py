@@ -415,3 +415,20 @@ def test_slerp_known_answer():
 
     np.testing.assert_allclose(_slerp(rotation_z(0.2), rotation_z(0.6), 0.25), rotation_z(0.3), atol=1e-12)
     np.testing.assert_allclose(_slerp(rotation_z(3.0), rotation_z(-3.0), 0.5), rotation_z(math.pi), atol=1e-12)  # the short way round
+
+
+def test_splits_do_not_depend_on_what_happens_to_be_importable(copy, monkeypatch):
+    import sys
+    import types
+
+    (copy / V / "splits.json").unlink()
+    without = _adapter(copy).splits()
+    # a devkit that would name other splits changes nothing unless asked for
+    fake = types.ModuleType("nuscenes.utils.splits")
+    fake.create_splits_scenes = lambda verbose=False: {"train": ["train-boring-train"], "val": ["val-boring-val"]}
+    monkeypatch.setitem(sys.modules, "nuscenes", types.ModuleType("nuscenes"))
+    monkeypatch.setitem(sys.modules, "nuscenes.utils", types.ModuleType("nuscenes.utils"))
+    monkeypatch.setitem(sys.modules, "nuscenes.utils.splits", fake)
+    assert _adapter(copy).splits() == without == ("all",)
+    with pytest.raises(ConfigError, match="splits: 'official' reads nuscenes-devkit's scene lists"):
+        _adapter(copy, splits="official")  # this copy's version has no official lists

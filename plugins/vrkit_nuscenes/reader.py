@@ -108,10 +108,12 @@ class NuScenesAdapter(DatasetAdapter):
         root: the data root (holds ``samples/``, ``maps/`` and the version folder).
         version: the version folder, e.g. ``"v1.0-mini"``, ``"v1.0-trainval"`` or your own.
         cameras: camera channels, in the order of ``Frame.images``.
-        splits: ``{split: [scene names]}`` or the path of a JSON/YAML file holding one. Default:
-            the version folder's ``splits.json`` if present, else the official split of
-            v1.0-mini, else the official splits from nuscenes-devkit if it is installed, else one
-            split ``"all"`` with every scene.
+        splits: ``{split: [scene names]}``, the path of a JSON/YAML file holding one, or
+            ``"official"`` (the official train/val/test scene lists, read from nuscenes-devkit,
+            which must then be installed). Default: the version folder's ``splits.json`` if
+            present, else the official split of v1.0-mini, else one split ``"all"`` with every
+            scene; never whatever happens to be importable, so a data set has the same splits on
+            every machine.
         bev: the vehicle definition the data set's BEV labels use, ``"lss"`` or ``"cvt"``
             (:attr:`grid_classes`, :attr:`min_visibility`; see :mod:`vrkit_nuscenes.bev`).
         ego_frame: which ego pose defines the frame of boxes and BEV labels: ``"lidar"`` (the
@@ -273,7 +275,14 @@ class NuScenesAdapter(DatasetAdapter):
     def _resolve_splits(self, splits) -> dict[str, tuple[str, ...]]:
         names = list(self._scenes_by_name)
         where, lenient = "splits", False  # official lists name scenes a partial copy may lack
-        if isinstance(splits, (str, Path)):
+        if isinstance(splits, str) and splits == "official":
+            official = _devkit_splits(self.version)
+            if official is None:
+                raise ConfigError(f"splits: 'official' reads nuscenes-devkit's scene lists for {self.version!r}; install "
+                                  "nuscenes-devkit (and use a v1.0-trainval, -test or -mini version), or give "
+                                  "{split: [scene names]} or a splits.json", key="splits")
+            splits, lenient = official, True
+        elif isinstance(splits, (str, Path)):
             where = str(splits)
             splits = _read_mapping(Path(splits).expanduser())
         elif splits is None:
@@ -283,8 +292,7 @@ class NuScenesAdapter(DatasetAdapter):
             elif self.version == "v1.0-mini" and set(names) & set(MINI_SPLITS["train"]):
                 splits, lenient = MINI_SPLITS, True
             else:
-                official = _devkit_splits(self.version)
-                splits, lenient = (official, True) if official else ({"all": names}, False)
+                splits, lenient = {"all": names}, False
         if not isinstance(splits, Mapping) or not splits:
             raise ConfigError(f"expected a mapping of split names to lists of scene names, got {type(splits).__name__}", file=where if where != "splits" else None, key="splits")
         out = {}
@@ -629,7 +637,7 @@ def _read_mapping(path: Path) -> Any:
 
 
 def _devkit_splits(version: str) -> dict[str, list[str]] | None:
-    """Official scene splits from nuscenes-devkit, when it happens to be installed (optional)."""
+    """Official scene splits from nuscenes-devkit (``splits: official``); None when it is not installed."""
     try:
         from nuscenes.utils.splits import create_splits_scenes  # type: ignore[import-not-found]
     except Exception:
