@@ -418,3 +418,16 @@ def test_a_refused_only_leaves_no_output_folder(recipe_file, tmp_path):
     with pytest.raises(ConfigError, match="is not finished"):
         execute(plan.select("train/source"), recipe, out, quiet=True)
     assert not out.exists()
+
+
+def test_a_done_json_written_before_file_records_is_still_trusted(recipe_file, tmp_path, capsys):
+    out = tmp_path / "out"
+    small = ["experiments=[{kind: source}]"]
+    _, plan = run(recipe_file, out, small)
+    done = stage_folders(plan, out)["train/source"] / DONE
+    record = json.loads(done.read_text())
+    del record["files"]
+    done.write_text(json.dumps(record))
+    capsys.readouterr()
+    summary, _ = run(recipe_file, out, small)
+    assert summary["ran"] == ["report"] and "warning" not in capsys.readouterr().err

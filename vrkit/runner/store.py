@@ -125,9 +125,13 @@ class StageStore:
             record = json.loads((folder / DONE).read_text())
         except (OSError, ValueError) as err:
             return f"{DONE} cannot be read ({type(err).__name__})"
-        files = record.get("files") if isinstance(record, dict) else None
+        if not isinstance(record, dict):
+            return f"{DONE} is not a JSON object"
+        files = record.get("files")
+        if files is None:  # written before outputs were recorded: nothing to check it against
+            return None
         if not isinstance(files, dict):
-            return f"{DONE} lists no output files"
+            return f"{DONE} has a malformed file list"
         for name, want in files.items():
             path = folder / name
             try:
