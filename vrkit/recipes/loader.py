@@ -19,7 +19,6 @@ from __future__ import annotations
 import ast
 import copy
 import functools
-import hashlib
 import importlib.util
 import math
 import re
@@ -28,6 +27,7 @@ from typing import Any, Mapping, Sequence
 
 import yaml
 
+from vrkit.cache import file_sha256
 from vrkit.data.bev import BEVGrid
 from vrkit.errors import ConfigError, PluginError, VrkitError
 from vrkit.recipes.recipe import SOURCE, Checkpoint, DataSpec, EvalDataSpec, Experiment, OutputsSpec, PluginRef, Recipe, TrainSpec
@@ -400,16 +400,12 @@ def _checkpoint(value: str | None, ctx: Context) -> Checkpoint | None:
 
 
 def _sha256(path: Path, ctx: Context, where: tuple, expected: str) -> str:
-    digest = hashlib.sha256()
     try:
-        with path.open("rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                digest.update(block)
+        return file_sha256(path)
     except IsADirectoryError:
         raise ctx.error(where, f"{str(path)!r} is a folder; expected {expected}") from None
     except OSError as err:
         raise ctx.error(where, f"cannot read {str(path)!r}: {err.strerror}") from None
-    return digest.hexdigest()
 
 
 #: Model options that name a weights file: stage keys hash the file's bytes, not only its name.

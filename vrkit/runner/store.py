@@ -22,7 +22,6 @@ whose size and modification time are unchanged since it was last verified is not
 
 from __future__ import annotations
 
-import hashlib
 import itertools
 import json
 import os
@@ -33,7 +32,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from vrkit.cache import atomic_write_text
+from vrkit.cache import atomic_write_text, file_sha256
 from vrkit.errors import VrkitError
 
 __all__ = ["StageStore", "OutputError", "DONE", "slug"]
@@ -63,21 +62,13 @@ def os_error(err: OSError, where: Path | str) -> OutputError:
 _VERIFIED: set[tuple[str, int, int]] = set()
 
 
-def file_digest(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def manifest(folder: Path) -> dict[str, dict[str, Any]]:
     """``{relative path: {"size", "sha256"}}`` of every file under ``folder`` but ``done.json``."""
     out = {}
     for path in sorted(folder.rglob("*")):
         if path.is_file() and path.name != DONE:
             stat = path.stat()
-            out[path.relative_to(folder).as_posix()] = {"size": stat.st_size, "sha256": file_digest(path)}
+            out[path.relative_to(folder).as_posix()] = {"size": stat.st_size, "sha256": file_sha256(path)}
             _VERIFIED.add((str(path), stat.st_size, stat.st_mtime_ns))
     return out
 
@@ -144,7 +135,7 @@ class StageStore:
             if state in _VERIFIED:
                 continue
             try:
-                if file_digest(path) != want.get("sha256"):
+                if file_sha256(path) != want.get("sha256"):
                     return f"{name} differs from what {DONE} recorded (SHA-256)"
             except OSError as err:
                 return f"{name} cannot be read ({err.strerror})"
