@@ -15,6 +15,7 @@ from typing import Any
 from vrkit.errors import ConfigError
 from vrkit.rig._parse import delta_name
 from vrkit.rig import PRESET_NAMES, FThetaModel, RigSpec, deltas_to_code, load_rig, preset
+from vrkit.rig.camera import image_size_problem
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -76,21 +77,10 @@ def parse_size(text: str) -> tuple[int, int]:
         size = (0, 0)
     if not sep or min(size) <= 0:
         raise ConfigError(f"expected WIDTHxHEIGHT with positive integers, got {text!r}", key="--resize")
-    check_image_size(*size, where="--size")
+    problem = image_size_problem(*size)
+    if problem:  # refused before anything is allocated
+        raise ConfigError(f"{size[0]}x{size[1]} is {problem}", key="--size")
     return size
-
-
-#: Pixels per camera image beyond which vrkit refuses a size up front (an 8K frame is 33 M).
-MAX_IMAGE_PIXELS = 64_000_000
-
-
-def check_image_size(width: int, height: int, where: str) -> None:
-    """Refuse an image size that cannot fit in memory, before anything is allocated."""
-    pixels = int(width) * int(height)
-    if pixels > MAX_IMAGE_PIXELS:
-        gib = pixels * 3 * 4 / 2**30  # one float32 RGB image
-        raise ConfigError(f"{width}x{height} is {pixels / 1e6:.0f} M pixels per image ({gib:.0f} GiB as float RGB); "
-                          f"vrkit takes at most {MAX_IMAGE_PIXELS / 1e6:.0f} M", key=where)
 
 
 def rig_summary(rig: RigSpec) -> dict[str, Any]:

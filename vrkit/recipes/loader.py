@@ -324,11 +324,13 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
         cfg["outputs"]["dir"] = str(Path("runs") / cfg["name"])
 
     source, targets = _build_rigs(cfg["rigs"], ctx)
+    from vrkit.rig.camera import image_size_problem  # vrkit.rig is loaded by _build_rigs already
+
     for rig, where in [(source, ("rigs", "source"))] + [(t, ("rigs",)) for t in targets]:
         for cam in rig.cameras:
-            if cam.width * cam.height > MAX_IMAGE_PIXELS:
-                raise ctx.error(where, f"camera {cam.name!r} of rig {rig.name!r} is {cam.width}x{cam.height}, "
-                                f"{cam.width * cam.height / 1e6:.0f} M pixels; vrkit takes at most {MAX_IMAGE_PIXELS / 1e6:.0f} M")
+            problem = image_size_problem(cam.width, cam.height)
+            if problem:
+                raise ctx.error(where, f"camera {cam.name!r} of rig {rig.name!r} is {cam.width}x{cam.height}, {problem}")
     grid = _build_grid(cfg["grid"], ctx)
 
     data = cfg["data"]
@@ -524,8 +526,6 @@ def _build_rigs(cfg: dict, ctx: Context) -> tuple[Any, list]:
     return source, targets
 
 
-#: Pixels per camera image beyond which a rig is refused up front (an 8K frame is 33 M).
-MAX_IMAGE_PIXELS = 64_000_000
 #: BEV cells beyond which a grid is refused up front (the paper's 200 x 200 is 40 k).
 MAX_GRID_CELLS = 16_000_000
 

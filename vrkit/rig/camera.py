@@ -23,7 +23,19 @@ from vrkit.geometry.transforms import (
 from vrkit.rig import _parse
 from vrkit.rig.models import CameraModel, FThetaModel, PinholeModel, _models_close, model_from_dict
 
-__all__ = ["CameraSpec", "perturb_pose", "yaw_pitch_roll"]
+__all__ = ["CameraSpec", "perturb_pose", "yaw_pitch_roll", "MAX_IMAGE_PIXELS", "image_size_problem"]
+
+#: Pixels per camera image beyond which vrkit refuses a size up front (an 8K frame is 33 M).
+MAX_IMAGE_PIXELS = 64_000_000
+
+
+def image_size_problem(width: int, height: int) -> str | None:
+    """Why a ``width x height`` image cannot fit in memory (with the estimate), or None when it can."""
+    pixels = int(width) * int(height)
+    if pixels <= MAX_IMAGE_PIXELS:
+        return None
+    gib = pixels * 3 * 4 / 2**30  # one float32 RGB image
+    return f"{pixels / 1e6:.0f} M pixels per image ({gib:.0f} GiB as float RGB); vrkit takes at most {MAX_IMAGE_PIXELS / 1e6:.0f} M"
 
 
 def perturb_pose(
