@@ -160,6 +160,7 @@ class Registry:
         if disabled is None:
             disabled = os.environ.get(DISABLE_ENV, "").split(",")
         self._disabled = {d.strip() for d in disabled if d and d.strip()}
+        self._warned: set[tuple[str, str]] = set()  # (kind, name) whose first-party precedence was announced
         # (kind, name) -> providers; a list because two distributions may claim one name.
         self._entries: dict[tuple[str, str], list[_Entry]] = {}
         for ep in entry_points:
@@ -280,10 +281,9 @@ class Registry:
             )
         return providers[0]
 
-    def _warn_once(self, key: tuple, message: str) -> None:
-        warned = self.__dict__.setdefault("_warned", set())
-        if key not in warned:
-            warned.add(key)
+    def _warn_once(self, key: tuple[str, str], message: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
             print(message, file=sys.stderr)
 
     def _not_found_message(self, kind: str, name: str) -> str:

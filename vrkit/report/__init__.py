@@ -31,11 +31,11 @@ from vrkit.report.figures import bev_picture, camera_picture, delta_plot, exampl
 from vrkit.report.stats import INTERVAL_METHOD, TEST_METHOD, paired_test
 from vrkit.report.tables import (
     VAL_BEST,
+    clean_rows,
     compare_methods,
     make_rows,
     markdown_table,
     mean_gaps,
-    plus_minus,
     rows_to_csv,
     rows_to_json,
     select_fractions,
@@ -209,7 +209,7 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
         "model": model_summary(recipe),
     }
     _write(out / "results.csv", rows_to_csv([*rows, *summary]))
-    _write(out / "results.json", rows_to_json(rows, {**meta, "summary": _clean(summary), "mean_gap": study["mean_gap"],
+    _write(out / "results.json", rows_to_json(rows, {**meta, "summary": clean_rows(summary), "mean_gap": study["mean_gap"],
                                                      "fraction_choice": study["fraction_choice_list"],
                                                      "comparisons": study["comparisons"]}))
 
@@ -239,10 +239,6 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
     missing = f", {len(found['missing'])} evaluations not run yet" if found["missing"] else ""
     seeds = f" over {len(recipe.seeds)} seeds" if len(recipe.seeds) > 1 else ""
     return f"{len(rows)} results{seeds}{missing}; report in {out / 'report.md'}"
-
-
-def _clean(rows: list[dict]) -> list[dict]:
-    return json.loads(rows_to_json(rows, {}))["results"]
 
 
 def _has_gap(rows: list[dict]) -> bool:
@@ -287,8 +283,7 @@ def summarize_study(recipe: Recipe, rows: list[dict]) -> dict[str, Any]:
                 comparisons.append({"rig": "mean gap", "a": a, "b": b, "seeds": seeds, **test})
     return {"summary": summary, "shown": shown, "fraction_rows": per_fraction, "fraction_choice": choice,
             "fraction_choice_list": [{"experiment": e, "rig": r, "fraction": f} for (e, r), f in choice.items()],
-            "mean_gap": {m: {k: v for k, v in g.items() if k != "per_seed"} | {"per_seed": {str(s): x for s, x in g["per_seed"].items()}}
-                         for m, g in gaps.items()},
+            "mean_gap": gaps,
             "comparisons": comparisons}
 
 

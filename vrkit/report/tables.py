@@ -32,7 +32,7 @@ from vrkit.report.stats import paired_test, summarize
 from vrkit.rig.rig import deltas_to_recipe
 
 __all__ = ["ResultRow", "make_rows", "add_gap", "rows_to_csv", "rows_to_json", "markdown_table", "MIN_GAP", "method_name",
-           "summarize_rows", "select_fractions", "with_val_choice", "mean_gaps", "compare_methods", "VAL_BEST",
+           "summarize_rows", "clean_rows", "select_fractions", "with_val_choice", "mean_gaps", "compare_methods", "VAL_BEST",
            "plus_minus"]
 
 #: Oracle-minus-source IoU below which the recovered share is not reported.
@@ -246,9 +246,13 @@ def rows_to_csv(rows: Sequence[ResultRow]) -> str:
     return buf.getvalue()
 
 
+def clean_rows(rows: Sequence[ResultRow]) -> list[ResultRow]:
+    """``rows`` with non-finite floats as None (JSON has no NaN)."""
+    return [{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()} for r in rows]
+
+
 def rows_to_json(rows: Sequence[ResultRow], meta: Mapping[str, Any]) -> str:
-    clean = [{k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()} for r in rows]
-    return json.dumps({**meta, "results": clean}, indent=2)
+    return json.dumps({**meta, "results": clean_rows(rows)}, indent=2)
 
 
 _KIND_ORDER = {"source": 0, "source_star": 1, "extrinsic_aug": 2, "nvs": 3, "oracle": 4}
