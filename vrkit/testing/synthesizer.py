@@ -206,7 +206,7 @@ def check_follows_rotation(plugin: Any) -> None:
     out = _synth(plugin, _make(plugin), frame.replace(images=images), target, f"into the rig turned {ROTATION_YAW_DEG:g} deg")
     found = out.images[0].mean(0)
     for k, p in enumerate(uv_t):
-        # the brightest pixel within 4 px of where the spot belongs, and of where it was
+        # the brightest pixel within 4 px of where the spot belongs
         x, y = float(p[0]), float(p[1])
         y0, y1, x0, x1 = max(int(y) - 4, 0), min(int(y) + 5, h), max(int(x) - 4, 0), min(int(x) + 5, w)
         window = found[y0:y1, x0:x1]
