@@ -145,3 +145,62 @@ def test_no_point_on_the_grid_gives_zeros():
     assert out.shape == (1, 2, 20, 20) and not out.any()
     out.sum().backward()
     assert not x.grad.any()
+
+
+def _two_rigs(dtype=torch.float64):
+    """Two samples on different calibrations: a 6-camera rig and the same rig raised by 0.7 m."""
+    rig = preset("nuscenes_6cam").resized(64, 32)
+    K = rig.intrinsics_tensor(dtype)[None].expand(2, -1, -1, -1).contiguous()
+    E = rig.extrinsics_tensor(dtype)[None].repeat(2, 1, 1, 1)
+    E[1, :, 2, 3] += 0.7
+    return K, E
+
+
+@pytest.mark.parametrize("spread", [1, 3])
+@pytest.mark.parametrize("resolution", [1.0, 6.0])  # 6 m cells take several 4 m-spaced bins of one pixel: matrix entries merge
+def test_sparse_pooling_equals_the_outer_product_with_gradients(spread, resolution):
+    K, E = _two_rigs()
+    grid = BEVGrid(x=(-24.0, 24.0), y=(-24.0, 24.0), resolution=resolution)
+    depth = torch.rand(2, 6, 4, 4, 8, dtype=torch.float64)
+    context = torch.rand(2, 6, 3, 4, 8, dtype=torch.float64)
+    grad = torch.rand(2, 3, *grid.shape[1:], dtype=torch.float64)
+    results = {}
+    for method in ("sparse", "segment"):
+        pooler = FrustumPooler(grid, depth_values(2.0, 18.0, 4.0), 8, method=method, spread=spread)
+        d, c = depth.clone().requires_grad_(True), context.clone().requires_grad_(True)
+        out = pooler.pool(d, c, K, E, (64, 32))
+        out.backward(grad)
+        results[method] = (out.detach(), d.grad, c.grad)
+        if method == "sparse":
+            plan = pooler.sparse_plan(K, E, (64, 32), (4, 8))
+            merged = len(plan.col) < len(plan.depth_index)
+            assert merged == (resolution == 6.0)  # 4 m bins split in 3 still land in separate 1 m cells
+    for a, b in zip(results["sparse"], results["segment"]):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    assert results["sparse"][0].abs().sum() > 0 and results["sparse"][1].abs().sum() > 0
+
+
+def test_sparse_pooling_gradcheck_with_spread_and_two_calibrations():
+    K, E = _two_rigs()
+    grid = BEVGrid(x=(-24.0, 24.0), y=(-24.0, 24.0), resolution=6.0)
+    pooler = FrustumPooler(grid, depth_values(2.0, 18.0, 4.0), 16, spread=2)
+    depth = torch.rand(2, 6, 4, 2, 4, dtype=torch.float64, requires_grad=True)
+    context = torch.rand(2, 6, 2, 2, 4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda d, c: pooler.pool(d, c, K, E, (64, 32)), (depth, context))
+
+
+def test_sparse_pooling_with_no_point_on_the_grid_and_in_half_precision():
+    K, E = _front_camera()
+    behind = BEVGrid(x=(-30.0, -10.0), y=(-10.0, 10.0), resolution=1.0)
+    depth = torch.rand(1, 1, 4, 4, 8, requires_grad=True)
+    context = torch.rand(1, 1, 2, 4, 8, requires_grad=True)
+    out = FrustumPooler(behind, depth_values(2.0, 18.0, 4.0), 8).pool(depth, context, K[None, None].float(), E[None, None].float(), (64, 32))
+    assert out.shape == (1, 2, 20, 20) and not out.any()
+    out.sum().backward()
+    assert not depth.grad.any() and not context.grad.any()
+    # bfloat16 factors are pooled in float32 and come back in bfloat16, within bfloat16's rounding
+    pooler = FrustumPooler(GRID, depth_values(2.0, 18.0, 4.0), 8)
+    full = pooler.pool(depth.detach(), context.detach(), K[None, None].float(), E[None, None].float(), (64, 32))
+    half = pooler.pool(depth.detach().bfloat16(), context.detach().bfloat16(), K[None, None].float(), E[None, None].float(), (64, 32))
+    assert half.dtype == torch.bfloat16 and full.abs().sum() > 0
+    torch.testing.assert_close(half.float(), full, rtol=2e-2, atol=2e-2)

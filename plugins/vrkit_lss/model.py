@@ -95,7 +95,8 @@ class LSSModel(BEVModel):
         channels: context channels lifted per depth (reference: 64).
         bev_channels: (compact) width of the BEV encoder.
         z_range: height band of the pillars in metres (LSS's ``zbound``: -10, 10, one bin).
-        pooling: ``"segment"`` (default) or ``"index_add"`` (see :mod:`vrkit_lss.pooling`).
+        pooling: ``"sparse"`` (default: no depth x context outer product), ``"segment"`` or
+            ``"index_add"``; the same sums (see :mod:`vrkit_lss.pooling`).
         depth_spread: (compact) sub-points each depth bin is splatted at, spread evenly over
             the bin (``FrustumPooler``'s ``spread``; default 1, one point per bin as in the
             official LSS). With bins coarser than the cells, 1 fills only every
@@ -175,7 +176,7 @@ class LSSModel(BEVModel):
         channels: int | None = None,
         bev_channels: int | None = None,
         z_range: Sequence[float] = (-10.0, 10.0),
-        pooling: str = "segment",
+        pooling: str = "sparse",
         pretrained: bool | str | None = None,
         image_size: Sequence[int] | None = None,
         depth_spread: int | None = None,
@@ -272,8 +273,7 @@ class LSSModel(BEVModel):
 
     def splat(self, depth: torch.Tensor, context: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
         """Outer product of depth and context, summed into BEV pillars: ``[B, C, X, Y]``."""
-        frustum = depth.unsqueeze(-1) * context.permute(0, 1, 3, 4, 2).unsqueeze(2)  # [B, N, D, h, w, C]
-        return self.pooler(frustum, intrinsics, extrinsics, image_size)
+        return self.pooler.pool(depth, context, intrinsics, extrinsics, image_size)
 
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> torch.Tensor:
         depth, context = self.lift(images)

@@ -1,14 +1,23 @@
 """Lift-splat pooling with a frustum-to-cell index cached per calibration.
 
 LSS lifts every feature-map pixel to ``D`` depth hypotheses, maps those points into the ego frame
-and sums the features that fall into each BEV pillar. Which point lands in which pillar depends
-only on the calibration, the image size and the grid, never on the image content, so
-:class:`FrustumPooler` computes that assignment once per calibration, already sorted by cell, and
-then pools every batch without any sort: one row gather and one segment sum
-(``torch.segment_reduce``) into the occupied cells, with a hand-written backward that is a
-gather too. A single ``index_add_`` (:func:`splat`) gives the same result; it is kept as the
-plain reference and as ``method="index_add"``, but on CPUs its per-element scatter is several
-times slower than the segment sum (see ``benchmarks/bench_lss_pooling.py``).
+and sums, per BEV pillar, the features of the points that fall into it. The feature of point
+``(n, d, q)`` is the outer product ``depth[n, d, q] * context[n, q, :]``. Which point lands in which
+pillar depends only on the calibration, the image size and the grid, never on the image content,
+so :class:`FrustumPooler` computes that assignment once per calibration (a batch's plan is cached
+too) and pools every batch without any sort.
+
+The default method, ``"sparse"``, never forms the ``[B, N, D, h, w, C]`` outer product. The pooled
+BEV is a sparse matrix times the context: ``bev[cell] = sum_q A[cell, q] * context[q]`` with
+``A[cell, q] = sum of depth[d, q] over the bins d of pixel q that land in the cell``. The matrix's
+structure (CSR over the occupied cells, and its transpose for the backward) is part of the cached
+plan; only its values, ``depth`` gathered, change per batch. The backward is the transposed product
+for the context and a sampled dense-dense product for the depth. This is BEVPool v2's idea (Huang
+& Huang 2022: precompute the depth-bin and feature index of every frustum point and multiply on the
+fly) in plain torch: feature traffic falls by about ``D``, and it runs wherever torch's sparse CSR
+products do (CPU through MKL, CUDA through cuSPARSE). ``"segment"`` (gather + ``segment_reduce``
+of the outer product) and ``"index_add"`` (one ``index_add_``, :func:`splat`) pool the outer
+product; they are kept as plain references (``benchmarks/bench_lss_pooling.py`` times all three).
 
 Depth bins coarser than the grid alias: a forward-looking camera puts every point of depth ``d``
 at ego ``x = t_x + d``, so 1 m bins on 0.5 m cells fill only every second row of cells, in a
@@ -17,7 +26,7 @@ BEV encoder with the other phase. ``spread`` (the compact LSS's ``depth_spread``
 default anti-aliased BEV encoder already copes with the gaps) splats each depth bin as a box over
 its whole interval ``[d - step / 2, d + step / 2)``:
 ``spread`` evenly spaced sub-points each get ``1 / spread`` of the feature. The assignment stays
-a cached index, so pooling stays one gather and one segment sum, ``spread`` times longer.
+a cached index; with ``"sparse"`` sub-points of one pixel in one cell merge into one matrix entry.
 """
 
 from __future__ import annotations
@@ -25,13 +34,17 @@ from __future__ import annotations
 from collections import OrderedDict
 from dataclasses import dataclass
 
+import warnings
+
 import torch
 
+from vrkit.data.bev import BEVGrid
 from vrkit.errors import ConfigError
 
-from vrkit.data.bev import BEVGrid
+__all__ = ["depth_values", "frustum_points", "cell_assignment", "splat", "PoolingPlan", "pillar_sum", "SparsePlan", "sparse_splat",
+           "FrustumPooler", "POOLING_METHODS"]
 
-__all__ = ["depth_values", "frustum_points", "cell_assignment", "splat", "PoolingPlan", "pillar_sum", "FrustumPooler"]
+POOLING_METHODS = ("sparse", "segment", "index_add")
 
 
 def depth_values(d_min: float, d_max: float, step: float) -> torch.Tensor:
@@ -176,6 +189,130 @@ def pillar_sum(features: torch.Tensor, plan: PoolingPlan) -> torch.Tensor:
     return _PillarSum.apply(features, plan)
 
 
+@dataclass(frozen=True)
+class SparsePlan:
+    """A batch's frustum as the structure of a sparse ``[occupied cells x pixels]`` matrix.
+
+    Pixels are the rows of the flattened context ``[B * N * h * w, C]``; depth points are the
+    entries of the flattened depth ``[B * N * D * h * w]``. Entry ``(u, q)`` of the matrix is the
+    sum of the depth values of pixel ``q``'s points in occupied cell ``u``.
+
+    Attributes:
+        depth_index: ``[K]`` the depth points that land on the grid.
+        entry_of_point: ``[K]`` the matrix entry each of them adds to (entries are in CSR order).
+        crow, col: ``[U + 1]``, ``[E]`` the CSR structure (rows: occupied cells; columns: pixels).
+        t_order, t_crow, t_col: the transpose's CSR structure: entry ``t_order[e]`` is its ``e``-th.
+        cell_batch, cell_index: ``[U]`` sample and flat cell ``i * Y + j`` of each occupied cell.
+        pixels, batch, cells: ``B * N * h * w``, ``B`` and ``X * Y``.
+        unique_points: whether each depth point lands once (``spread`` 1), so the backward copies.
+    """
+
+    depth_index: torch.Tensor
+    entry_of_point: torch.Tensor
+    crow: torch.Tensor
+    col: torch.Tensor
+    t_order: torch.Tensor
+    t_crow: torch.Tensor
+    t_col: torch.Tensor
+    cell_batch: torch.Tensor
+    cell_index: torch.Tensor
+    pixels: int
+    batch: int
+    cells: int
+    unique_points: bool = True
+
+    @classmethod
+    def build(cls, depth_index: torch.Tensor, batch_cell: torch.Tensor, bins: int, pixels_per_camera: int, pixels: int, batch: int, cells: int,
+              unique_points: bool = True) -> "SparsePlan":
+        """From depth points and their flat ``sample * cells + cell`` indices.
+
+        ``depth_index`` indexes ``[B * N * D * h * w]``, so its pixel is
+        ``(depth_index // (D * hw)) * hw + depth_index % hw`` with ``hw = pixels_per_camera``.
+        """
+        hw = pixels_per_camera
+        pixel = torch.div(depth_index, bins * hw, rounding_mode="floor") * hw + depth_index % hw
+        entry_key, entry_of_point = torch.unique(batch_cell * pixels + pixel, return_inverse=True)  # sorted: CSR order
+        occupied, row = torch.unique_consecutive(torch.div(entry_key, pixels, rounding_mode="floor"), return_inverse=True)
+        col = entry_key % pixels
+        t_order = torch.argsort(col, stable=True)
+        return cls(depth_index, entry_of_point, _offsets(row, len(occupied)), col, t_order, _offsets(col, pixels), row[t_order],
+                   occupied // cells, occupied % cells, pixels, batch, cells, unique_points)
+
+    @property
+    def occupied(self) -> int:
+        return len(self.cell_index)
+
+
+def _offsets(sorted_rows: torch.Tensor, n: int) -> torch.Tensor:
+    """CSR row offsets ``[n + 1]`` of entries whose rows are ``sorted_rows``."""
+    crow = sorted_rows.new_zeros(n + 1)
+    crow[1:] = torch.bincount(sorted_rows, minlength=n).cumsum(0)
+    return crow
+
+
+def _csr(crow: torch.Tensor, col: torch.Tensor, values: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
+    with warnings.catch_warnings():  # torch calls its CSR support beta, once per process; the products used here are stable
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(crow, col, values, shape, check_invariants=False)
+
+
+class _SparseSplat(torch.autograd.Function):
+    """``bev = A(depth) @ context`` per occupied cell, written into a dense ``[B, C, X * Y]``."""
+
+    @staticmethod
+    def forward(ctx, depth: torch.Tensor, context: torch.Tensor, plan: SparsePlan, scale: float) -> torch.Tensor:
+        out = context.new_zeros(plan.batch, context.shape[1], plan.cells)
+        values = depth.new_zeros(len(plan.col)).index_add_(0, plan.entry_of_point, depth.index_select(0, plan.depth_index))
+        if scale != 1.0:
+            values *= scale
+        if plan.occupied:  # otherwise no point is on the grid and the sums stay zero
+            out[plan.cell_batch, :, plan.cell_index] = _csr(plan.crow, plan.col, values, (plan.occupied, plan.pixels)) @ context
+        ctx.save_for_backward(values, context)
+        ctx.plan, ctx.scale, ctx.depth_size = plan, scale, depth.shape[0]
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        values, context = ctx.saved_tensors
+        plan = ctx.plan
+        grad_depth = grad_context = None
+        per_cell = grad[plan.cell_batch, :, plan.cell_index] if plan.occupied else None  # [U, C]
+        if ctx.needs_input_grad[0]:
+            grad_depth = grad.new_zeros(ctx.depth_size)
+            if plan.occupied:
+                # d bev[u] / d depth[p] = scale * context[q(p)]: one dot product per matrix entry.
+                pattern = _csr(plan.crow, plan.col, values, (plan.occupied, plan.pixels))
+                per_entry = torch.sparse.sampled_addmm(pattern, per_cell, context.T, beta=0.0).values()
+                per_point = per_entry.index_select(0, plan.entry_of_point) * ctx.scale
+                if plan.unique_points:
+                    grad_depth.index_copy_(0, plan.depth_index, per_point)
+                else:
+                    grad_depth.index_add_(0, plan.depth_index, per_point)  # a spread bin feeds several entries
+        if ctx.needs_input_grad[1]:
+            grad_context = grad.new_zeros(context.shape)
+            if plan.occupied:
+                grad_context = _csr(plan.t_crow, plan.t_col, values.index_select(0, plan.t_order), (plan.pixels, plan.occupied)) @ per_cell
+        return grad_depth, grad_context, None, None
+
+
+def sparse_splat(depth: torch.Tensor, context: torch.Tensor, plan: SparsePlan, scale: float = 1.0) -> torch.Tensor:
+    """``scale * sum over points of depth x context`` per cell, without the outer product.
+
+    Args:
+        depth: ``[B * N * D * h * w]`` depth probabilities, flattened.
+        context: ``[B * N * h * w, C]`` per-pixel features.
+        plan: the batch's :class:`SparsePlan`.
+
+    Returns:
+        ``[B, C, X * Y]``, differentiable with respect to both inputs. Half-precision inputs are
+        pooled in float32 (sparse products are not defined for them everywhere) and cast back.
+    """
+    dtype = torch.promote_types(depth.dtype, context.dtype)
+    work = torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
+    out = _SparseSplat.apply(depth.to(work), context.to(work).contiguous(), plan, float(scale))
+    return out.to(dtype)
+
+
 class FrustumPooler:
     """Pools frustum features into BEV cells, caching the assignment per calibration.
 
@@ -185,18 +322,22 @@ class FrustumPooler:
         stride: feature-map stride.
         z_range: the height band kept (metres).
         cache_size: calibrations remembered (least recently used are forgotten).
-        method: ``"segment"`` (default: gather + segment sum) or ``"index_add"`` (one
-            ``index_add_``); both give the same sums.
+        method: ``"sparse"`` (default: a sparse matrix product, no outer product),
+            ``"segment"`` (gather + segment sum of the outer product) or ``"index_add"`` (one
+            ``index_add_`` of it); all give the same sums (module docstring).
         spread: sub-points per depth bin (default 1: each bin is one point at its depth). With
             ``spread = m`` bin ``d`` is splatted at ``d + step * ((s + 0.5) / m - 0.5)``,
             ``s < m``, each sub-point carrying ``1 / m`` of the feature: a box filter over the
             bin, the anti-aliasing needed when ``step`` exceeds the cell size (module docstring).
         step: the bin width for ``spread`` (default: the spacing of ``depths``).
 
-    Shapes:
-        - features: ``[B, N, D, h, w, C]``
+    Shapes (:meth:`pool`, the model's call):
+        - depth ``[B, N, D, h, w]``, context ``[B, N, C, h, w]``
         - intrinsics ``[B, N, 3, 3]``, extrinsics ``[B, N, 4, 4]``
         - returns ``[B, C, X, Y]``
+
+    Calling the pooler on ready-made point features ``[B, N, D, h, w, C]`` (any feature, not only
+    an outer product) pools them with ``"segment"`` or ``"index_add"``.
 
     The cache key of a sample is the bytes of its intrinsics and extrinsics plus the image size,
     so a rig seen again (every batch of a fixed rig) costs one dictionary look-up. Geometry is
@@ -205,9 +346,9 @@ class FrustumPooler:
     """
 
     def __init__(self, grid: BEVGrid, depths: torch.Tensor, stride: int, z_range: tuple[float, float] = (-10.0, 10.0), cache_size: int = 256,
-                 method: str = "segment", spread: int = 1, step: float | None = None):
-        if method not in ("segment", "index_add"):
-            raise ConfigError(f"pooling method must be 'segment' or 'index_add', got {method!r}", key="model.pooling")
+                 method: str = "sparse", spread: int = 1, step: float | None = None):
+        if method not in POOLING_METHODS:
+            raise ConfigError(f"pooling method must be one of {', '.join(POOLING_METHODS)}, got {method!r}", key="model.pooling")
         if int(spread) != spread or spread < 1:
             raise ConfigError(f"spread must be a positive integer, got {spread!r}", key="model.options.spread")
         self.grid, self.stride, self.z_range = grid, int(stride), (float(z_range[0]), float(z_range[1]))
@@ -218,7 +359,7 @@ class FrustumPooler:
         self.step = float(step)
         self.cache_size, self.method = cache_size, method
         self._cache: OrderedDict[tuple, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
-        self._plans: OrderedDict[tuple, PoolingPlan] = OrderedDict()
+        self._plans: OrderedDict[tuple, PoolingPlan | SparsePlan] = OrderedDict()
         self.hits = self.misses = 0
 
     def clear(self) -> None:
@@ -269,17 +410,34 @@ class FrustumPooler:
 
     def plan(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], points_per_sample: int) -> PoolingPlan:
         """The :class:`PoolingPlan` of a batch (cached per batch of calibrations)."""
+        def build() -> PoolingPlan:
+            src, dst = self.batch_index(intrinsics, extrinsics, image_size, points_per_sample)
+            return PoolingPlan.build(src, dst, intrinsics.shape[0] * points_per_sample, intrinsics.shape[0], self._cells, unique_rows=self.spread == 1)
+        return self._batch_plan("segment", intrinsics, extrinsics, image_size, build)
+
+    def sparse_plan(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], feature_size: tuple[int, int]) -> SparsePlan:
+        """The :class:`SparsePlan` of a batch whose feature maps are ``feature_size = (h, w)``."""
+        def build() -> SparsePlan:
+            b, n = intrinsics.shape[:2]
+            hw = feature_size[0] * feature_size[1]
+            src, dst = self.batch_index(intrinsics, extrinsics, image_size, n * len(self.depths) * hw)
+            return SparsePlan.build(src, dst, len(self.depths), hw, b * n * hw, b, self._cells, unique_points=self.spread == 1)
+        return self._batch_plan("sparse", intrinsics, extrinsics, image_size, build)
+
+    @property
+    def _cells(self) -> int:
+        return self.grid.shape[1] * self.grid.shape[2]
+
+    def _batch_plan(self, kind: str, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], build):
         K = intrinsics.detach().to("cpu", torch.float64)
         E = extrinsics.detach().to("cpu", torch.float64)
-        key = tuple(self._key(K[b], E[b], image_size, intrinsics.device) for b in range(K.shape[0]))
+        key = (kind, *(self._key(K[b], E[b], image_size, intrinsics.device) for b in range(K.shape[0])))
         plan = self._plans.get(key)
         if plan is not None:
             self._plans.move_to_end(key)
-            self.hits += len(key)
+            self.hits += K.shape[0]
             return plan
-        src, dst = self.batch_index(intrinsics, extrinsics, image_size, points_per_sample)
-        _, nx, ny = self.grid.shape
-        plan = PoolingPlan.build(src, dst, intrinsics.shape[0] * points_per_sample, intrinsics.shape[0], nx * ny, unique_rows=self.spread == 1)
+        plan = build()
         self._plans[key] = plan
         if len(self._plans) > 8:  # batch plans are large; a handful covers a fixed rig and its augmentations' repeats
             self._plans.popitem(last=False)
@@ -287,22 +445,33 @@ class FrustumPooler:
 
     def batch_index(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], points_per_sample: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Indices into the flattened batch: rows of ``[B * P, C]`` and cells of ``[B * X * Y]``."""
-        _, nx, ny = self.grid.shape
         src, dst = [], []
         for b in range(intrinsics.shape[0]):
             p, c = self.sample_index(intrinsics[b], extrinsics[b], image_size, intrinsics.device)
             src.append(p + b * points_per_sample)
-            dst.append(c + b * nx * ny)
+            dst.append(c + b * self._cells)
         return torch.cat(src), torch.cat(dst)
 
+    def pool(self, depth: torch.Tensor, context: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+        """Pool ``depth [B, N, D, h, w]`` x ``context [B, N, C, h, w]`` into ``[B, C, X, Y]``."""
+        if self.method != "sparse":
+            return self(depth.unsqueeze(-1) * context.permute(0, 1, 3, 4, 2).unsqueeze(2), intrinsics, extrinsics, image_size)
+        b, n, d, h, w = depth.shape
+        c = context.shape[2]
+        _, nx, ny = self.grid.shape
+        plan = self.sparse_plan(intrinsics, extrinsics, image_size, (h, w))
+        pixels = context.permute(0, 1, 3, 4, 2).reshape(b * n * h * w, c)
+        return sparse_splat(depth.reshape(-1), pixels, plan, 1.0 / self.spread).reshape(b, c, nx, ny)
+
     def __call__(self, features: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+        """Pool ready-made point features ``[B, N, D, h, w, C]`` into ``[B, C, X, Y]``."""
         b, n, d, h, w, c = features.shape
         _, nx, ny = self.grid.shape
         if self.method == "index_add":
             src, dst = self.batch_index(intrinsics, extrinsics, image_size, n * d * h * w)
             pooled = splat(features.reshape(-1, c), src, dst, b * nx * ny)
             pooled = pooled.reshape(b, nx, ny, c).permute(0, 3, 1, 2)
-        else:
+        else:  # "segment", and "sparse", whose matrix needs the factors: pooling given features is a segment sum
             plan = self.plan(intrinsics, extrinsics, image_size, n * d * h * w)
             pooled = pillar_sum(features.reshape(-1, c), plan).reshape(b, c, nx, ny)
         return pooled if self.spread == 1 else pooled * (1.0 / self.spread)

@@ -158,7 +158,7 @@ def reference_cells(points: torch.Tensor, dx: torch.Tensor, bx: torch.Tensor, nx
 class ReferencePooler(FrustumPooler):
     """:class:`FrustumPooler` with the official frustum, float32 geometry and truncating cells."""
 
-    def __init__(self, grid: BEVGrid, depths: torch.Tensor, downsample: int, z_range: tuple[float, float], method: str = "segment"):
+    def __init__(self, grid: BEVGrid, depths: torch.Tensor, downsample: int, z_range: tuple[float, float], method: str = "sparse"):
         super().__init__(grid, depths, downsample, z_range, method=method)
         self.dx, self.bx, self.nx = grid_state(grid, z_range)
 
