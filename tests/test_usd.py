@@ -246,3 +246,144 @@ def test_an_authored_focal_length_of_zero_is_refused_not_replaced():
     cam.CreateHorizontalApertureAttr(0.0)
     with pytest.raises(DataError, match="got 18.0, 0.0"):
         camera_model(cam.GetPrim(), 320)
+
+
+def _lens_camera(a, schema=None, **attrs):
+    """A camera prim with an applied (unregistered) lens schema and ``omni:lensdistortion:*`` values."""
+    from pxr import Gf, Sdf, UsdGeom
+
+    prim = UsdGeom.Camera.Define(a.stage, "/World/Ego/cam").GetPrim()
+    if schema:
+        prim.AddAppliedSchema(schema)  # ApplyAPI refuses schemas usd-core does not know
+    for name, value in attrs.items():
+        kind = (Sdf.ValueTypeNames.Token if isinstance(value, str) else
+                Sdf.ValueTypeNames.Float2 if isinstance(value, tuple) else Sdf.ValueTypeNames.Float)
+        prim.CreateAttribute(f"omni:lensdistortion:{name.replace('__', ':')}", kind).Set(Gf.Vec2f(*value) if isinstance(value, tuple) else value)
+    return prim
+
+
+def test_ftheta_lens_distortion_schema_is_read_as_ftheta(tmp_path):
+    a = StageAuthor()
+    a.xform("/World/Ego")
+    _car(a, "/World/car")
+    prim = _lens_camera(a, "OmniLensDistortionFthetaAPI", model="ftheta", ftheta__nominalWidth=1920.0, ftheta__nominalHeight=1080.0,
+                        ftheta__opticalCenter=(961.0, 541.0), ftheta__maxFov=200.0, ftheta__k0=0.0, ftheta__k1=0.0018,
+                        ftheta__k2=1e-8, ftheta__k3=0.0, ftheta__k4=0.0)
+    model, w, h = camera_model(prim, 480)
+    assert isinstance(model, FThetaModel) and (w, h) == (480, 270)
+    assert model.bw_poly[1] == pytest.approx(0.0018 * 4) and model.bw_poly[2] == pytest.approx(1e-8 * 16, rel=1e-5)
+    # opticalCenter counts from the image corner, vrkit from the first pixel's centre.
+    assert (model.cx, model.cy) == pytest.approx((961 / 4 - 0.5, 541 / 4 - 0.5))
+    assert model.max_fov == pytest.approx(math.radians(200))
+    # The stage's own rig gets the f-theta camera, not a pinhole.
+    path = a.save(tmp_path / "fish.usda")
+    assert isinstance(stage_rig(read_stage(path), 480).cameras[0].model, FThetaModel)
+    # The schema alone: Omniverse renders its fallbacks (1936 x 1216, k1 = 0.00245, 200 degrees).
+    b = StageAuthor()
+    model, w, h = camera_model(_lens_camera(b, "OmniLensDistortionFthetaAPI"))
+    assert isinstance(model, FThetaModel) and (w, h) == (1936, 1216) and model.bw_poly[1] == pytest.approx(0.00245)
+    # The model token and the attributes without the schema say the same.
+    c = StageAuthor()
+    assert isinstance(camera_model(_lens_camera(c, None, model="ftheta", ftheta__k1=0.002), 64)[0], FThetaModel)
+
+
+@pytest.mark.parametrize("schema, attrs, message", [
+    ("OmniLensDistortionKannalaBrandtK3API", {"kannalaBrandtK3__k0": 0.1},
+     "lens distortion schema OmniLensDistortionKannalaBrandtK3API is not supported; vrkit reads OmniLensDistortionFthetaAPI only"),
+    ("OmniLensDistortionFthetaAPI", {"model": "opencvPinhole"},
+     "lens distortion model 'opencvPinhole' (omni:lensdistortion:model) is not supported; "
+     "vrkit reads OmniLensDistortionFthetaAPI (model 'ftheta') only"),
+    (None, {"model": "lut"},
+     "lens distortion model 'lut' (omni:lensdistortion:model) is not supported; vrkit reads OmniLensDistortionFthetaAPI (model 'ftheta') only"),
+    (None, {"opencvFisheye__k1": 0.2},
+     "lens distortion attributes omni:lensdistortion:opencvFisheye:* (model 'opencvFisheye') are not supported; "
+     "vrkit reads OmniLensDistortionFthetaAPI (model 'ftheta') only"),
+    ("OmniLensDistortionFthetaAPI", {"ftheta__k0": 0.01},
+     "omni:lensdistortion:ftheta:k0 must be 0 (vrkit's f-theta model puts the optical axis through the optical centre), got 0.01"),
+    ("OmniLensDistortionFthetaAPI", {"ftheta__nominalWidth": 0.0},
+     "f-theta camera needs a positive omni:lensdistortion:ftheta:nominalWidth and nominalHeight, got 0 x 1216"),
+])
+def test_other_lens_distortions_are_refused_not_read_as_pinholes(tmp_path, schema, attrs, message):
+    a = StageAuthor()
+    a.xform("/World/Ego")
+    _car(a, "/World/car")
+    _lens_camera(a, schema, **attrs)
+    path = a.save(tmp_path / "lens.usda")
+    with pytest.raises(DataError) as info:
+        stage_rig(read_stage(path))
+    assert str(info.value) == f"{path}: /World/Ego/cam: {message}"
+
+
+def test_a_lens_schema_and_an_older_projection_that_disagree_are_refused():
+    from pxr import Sdf
+
+    a = StageAuthor()
+    prim = _lens_camera(a, "OmniLensDistortionFthetaAPI")
+    prim.CreateAttribute("cameraProjectionType", Sdf.ValueTypeNames.Token).Set("fisheyeKannalaBrandtK3")
+    with pytest.raises(DataError, match="^/World/Ego/cam: cameraProjectionType 'fisheyeKannalaBrandtK3' contradicts the "
+                                        "OmniLensDistortionFthetaAPI lens; author one of them$"):
+        camera_model(prim)
+
+
+def test_several_class_labels_are_all_matched_and_vehicle_counts():
+    from vrkit.render.usd import boxes_at, category_of, semantic_labels
+
+    a = StageAuthor()
+    a.xform("/World/ego")
+    for k, (name, labels, form) in enumerate([("Truck", ["vehicle", "truck"], "labels"), ("Thing", ["vehicle"], "labels"),
+                                              ("Bus", ["vehicle", "bus"], "legacy"), ("House", ["building"], "labels")]):
+        a.xform(f"/World/{name}", np.array([[1, 0, 0, 10.0 * (k + 1)], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]))
+        a.label(f"/World/{name}", labels, form=form)
+        _car(a, f"/World/{name}/body")
+    contents = read_stage(a.stage)
+    assert semantic_labels(contents.stage.GetPrimAtPath("/World/Truck")) == ("vehicle", "truck")
+    assert semantic_labels(contents.stage.GetPrimAtPath("/World/Bus")) == ("vehicle", "bus")  # two legacy instances
+    assert category_of(["vehicle", "truck"]) == "vehicle.truck" and category_of("vehicle") == "vehicle.car"
+    objects = {o.name: o for o in contents.scene.objects}
+    got = {n: (objects[f"/World/{n}"].semantic, objects[f"/World/{n}"].category) for n in ("Truck", "Thing", "Bus", "House")}
+    assert got == {"Truck": ("truck", "vehicle.truck"), "Thing": ("vehicle", "vehicle.car"), "Bus": ("bus", "vehicle.bus.rigid"),
+                   "House": ("building", "")}
+    centres, _, _, cats, _ = boxes_at(contents.scene, 0.0, np.eye(4))
+    assert cats == ("vehicle.truck", "vehicle.car", "vehicle.bus.rigid")
+    np.testing.assert_allclose(centres[:, 0], [10, 20, 30])
+
+
+def test_rendered_usd_frame_json_names_its_semantic_classes(tmp_path):
+    import json
+
+    import cv2
+
+    from vrkit.cli.main import main
+
+    stage = write_example_stage(tmp_path / "street.usda", frames=1)
+    out = tmp_path / "out"
+    assert main(["render", str(stage), "--size", "48x27", "--no-lidar", "--out", str(out)]) == 0
+    info = json.loads((out / "0000" / "frame.json").read_text())
+    assert info["semantic_classes"] == ["road", "car", "truck"]  # id k is semantic_classes[k - 1]
+    ids = cv2.imread(str(out / "0000" / "CAM_FRONT_semantic.png"), cv2.IMREAD_UNCHANGED)
+    assert set(np.unique(ids)) <= {0, 1, 2, 3} and 1 in ids and 3 in ids  # the road and the truck ahead
+
+
+_TF_TEXT = ("\n\tError in 'pxrInternal_v0_26_11__pxrReserved__::Sdf_TextFileFormatParser::_RaiseErrorPEGTL' at line 48 in file "
+            "/opt/USD/pxr/usd/sdf/textParserHelpers.h : '/data/junk.usda:2:1: parse error matching "
+            "pxrInternal_v0_26_11__pxrReserved___pegtl::internal::eof at 'this is not usd {' in </>\n'\n\tError in "
+            "'pxrInternal_v0_26_11__pxrReserved__::UsdStage::Open' at line 1287 in file /opt/USD/pxr/usd/usd/stage.cpp : "
+            "'Failed to open layer @/data/junk.usda@'")
+
+
+def test_pxr_errors_are_shortened_to_their_messages(tmp_path):
+    from vrkit.render.usd import _pxr_reason
+
+    assert _pxr_reason(RuntimeError(_TF_TEXT), "/data/junk.usda") == (
+        "line 2, column 1: parse error matching pegtl::internal::eof at 'this is not usd {' in </>")
+    assert _pxr_reason(RuntimeError("x " * 300), "f.usda").endswith(" ...")
+    # Real files, whatever the installed usd-core says about them: one line, the file first, no C++.
+    (tmp_path / "junk.usda").write_text("#usda 1.0\nthis is not usd {")
+    (tmp_path / "empty.usda").write_text("")
+    (tmp_path / "cut.usdc").write_bytes(b"PXR-USDC\x00\x01")
+    for name in ("junk.usda", "empty.usda", "cut.usdc"):
+        with pytest.raises(DataError) as info:
+            read_stage(tmp_path / name)
+        text = str(info.value)
+        assert text.startswith(f"{tmp_path / name}: cannot open USD stage: ") and "\n" not in text, text
+        assert not any(s in text for s in ("Error in", ".cpp", "pxrInternal", "Failed to open layer")), text

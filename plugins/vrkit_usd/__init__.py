@@ -29,7 +29,8 @@ from vrkit.rig import CameraSpec, RigSpec, load_rig
 
 __all__ = ["USDSceneAdapter", "stage_rig"]
 
-VERSION = "usd-1"
+# In the render cache key: frames cached before usd-2 took a prim's first class label only.
+VERSION = "usd-2"
 
 
 def stage_rig(contents, width: int = 352, name: str | None = None) -> RigSpec:

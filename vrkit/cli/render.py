@@ -6,7 +6,8 @@
 SCENE is a USD file or ``procedural:KEY=VALUE,...`` with keys ``town`` (town seed), ``scene``
 (traffic seed), ``frames``, ``blocks``, ``fps``. Each frame gets a folder with, per camera,
 ``<cam>_rgb.png``, ``<cam>_depth.png`` (uint16 millimetres, 0 = none), ``<cam>_semantic.png``
-(class ids), plus ``bev.png`` (vehicle cells) and ``frame.json`` (calibration, ego pose, boxes).
+(class ids), plus ``bev.png`` (vehicle cells) and ``frame.json`` (calibration, ego pose, the class
+names of the semantic ids, boxes).
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ def _procedural(text: str, rig_arg, size, lidar: bool):
 
 def _usd(path: str, rig_arg, size, lidar: bool):
     data = get_plugin("datasets", "usd")(path=path, split="test", rig=rig_arg, lidar=lidar, camera_width=size[0] if size else 352)
-    return data, lambda rig: data.frames("test", rig), ()
+    return data, lambda rig: data.frames("test", rig), data.semantic_classes
 
 
 def run(args: argparse.Namespace) -> int:

@@ -10,7 +10,9 @@ Convention:
     down -Z with +Y up; lens and filmback values are in tenths of a scene unit, so focal length
     over aperture is unit-free. An object is the nearest prim carrying a semantic label (either
     the legacy ``semantic:<inst>:params:semanticType/semanticData`` attributes or OpenUSD's
-    ``SemanticsLabelsAPI``) together with every mesh below it; unlabelled meshes are stuff.
+    ``SemanticsLabelsAPI``) together with every mesh below it; unlabelled meshes are stuff. A
+    prim with several class labels gets the category of the first pattern (in the mapping's
+    order) that any of them matches.
 """
 
 from __future__ import annotations
@@ -18,18 +20,21 @@ from __future__ import annotations
 import fnmatch
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 
-from vrkit.errors import DataError
+from vrkit.errors import DataError, RigError
 from vrkit.render.scene import Mesh, Scene, SceneObject, Track
 
-__all__ = ["DEFAULT_CATEGORIES", "StageContents", "boxes_at", "camera_model", "category_of", "read_stage", "semantic_label"]
+__all__ = ["DEFAULT_CATEGORIES", "StageContents", "boxes_at", "camera_model", "category_of", "read_stage", "semantic_label", "semantic_labels"]
 
-#: Label string pattern -> box category. Labels already in nuScenes form pass through.
+#: Label string pattern -> box category. Labels already in nuScenes form pass through. For a prim
+#: with several labels the first matching pattern decides, so the bare ``vehicle`` comes last:
+#: ``["vehicle", "truck"]`` is a truck, ``["vehicle"]`` alone a car.
 DEFAULT_CATEGORIES: Mapping[str, str] = {
     "vehicle.*": "*",
     "human.*": "*",
@@ -51,38 +56,53 @@ DEFAULT_CATEGORIES: Mapping[str, str] = {
     "person": "human.pedestrian.adult",
     "pedestrian": "human.pedestrian.adult",
     "rider": "human.pedestrian.adult",
+    # nuScenes has no category for "some vehicle"; its commonest one keeps the box in every
+    # vehicle class (LSS's vehicle.*, CVT's list).
+    "vehicle": "vehicle.car",
 }
 
 _USD_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
-def category_of(label: str, categories: Mapping[str, str] = DEFAULT_CATEGORIES) -> str:
-    """The box category for a semantic label (``""``: stuff, no box). Case-insensitive patterns;
-    a target of ``"*"`` keeps the label itself."""
-    low = label.lower()
+def category_of(label: str | Sequence[str], categories: Mapping[str, str] = DEFAULT_CATEGORIES) -> str:
+    """The box category for a semantic label or a prim's labels (``""``: stuff, no box).
+    Case-insensitive patterns; a target of ``"*"`` keeps the label itself."""
+    return _classify((label,) if isinstance(label, str) else tuple(label), categories)[1]
+
+
+def _classify(labels: tuple[str, ...], categories: Mapping[str, str]) -> tuple[str, str]:
+    """``(label, category)``: the label that decided the category (the first label when none does)."""
     for pattern, target in categories.items():
-        if fnmatch.fnmatchcase(low, pattern.lower()):
-            return label if target == "*" else target
-    return ""
+        for label in labels:
+            if fnmatch.fnmatchcase(label.lower(), pattern.lower()):
+                return label, (label if target == "*" else target)
+    return (labels[0] if labels else ""), ""
 
 
-def semantic_label(prim, time=None) -> str:
-    """The class label authored on ``prim`` itself (``""`` when none), in either form."""
-    legacy = {}
+def semantic_labels(prim) -> tuple[str, ...]:
+    """Every class label authored on ``prim`` itself, in either form, in authored order; the
+    labels of the first other taxonomy when there is no ``class`` one; ``()`` when none."""
+    found: dict[str, dict[str, None]] = {}
     for attr in prim.GetAttributes():
         name = attr.GetName()
         if name.startswith("semantic:") and name.endswith(":params:semanticType"):
             inst = name[len("semantic:") : -len(":params:semanticType")]
             data = prim.GetAttribute(f"semantic:{inst}:params:semanticData")
             if data and data.Get() is not None:
-                legacy[str(attr.Get() or "")] = str(data.Get())
+                found.setdefault(str(attr.Get() or ""), {})[str(data.Get())] = None
         elif name.startswith("semantics:labels:"):
-            labels = attr.Get()
-            if labels:
-                legacy.setdefault(name[len("semantics:labels:") :], str(labels[0]))
-    if not legacy:
-        return ""
-    return legacy.get("class") or next(iter(legacy.values()))
+            for label in attr.Get() or ():
+                found.setdefault(name[len("semantics:labels:") :], {})[str(label)] = None
+    found = {k: v for k, v in found.items() if v}
+    if not found:
+        return ()
+    return tuple(found.get("class") or next(iter(found.values())))
+
+
+def semantic_label(prim, time=None) -> str:
+    """The first class label authored on ``prim`` itself (``""`` when none), in either form."""
+    labels = semantic_labels(prim)
+    return labels[0] if labels else ""
 
 
 @dataclass
@@ -332,15 +352,16 @@ def _is_animated(prim) -> bool:
 
 
 def _labelled_ancestor(prim, labels: dict):
+    """The nearest prim at or above ``prim`` with class labels, and its labels (``None, ()``)."""
     p = prim
     while p and p.GetPath().pathString != "/":
         key = p.GetPath().pathString
         if key not in labels:
-            labels[key] = semantic_label(p)
+            labels[key] = semantic_labels(p)
         if labels[key]:
             return p, labels[key]
         p = p.GetParent()
-    return None, ""
+    return None, ()
 
 
 class _InstanceIds:
@@ -401,19 +422,50 @@ def _instanced_objects(prim, codes, fps, c, categories, labels, ids, tex_cache, 
     c_inv = np.linalg.inv(c)
     protos = []
     for root in roots:
-        label = semantic_label(root) or _labelled_ancestor(prim, labels)[1]
+        label, category = _classify(semantic_labels(root) or _labelled_ancestor(prim, labels)[1], categories)
         meshes = [(p, p.GetPath().pathString) for p in Usd.PrimRange(root, predicate) if p.IsA(UsdGeom.Mesh)]
-        protos.append((root, label, meshes))
+        protos.append((root, label, category, meshes))
     objects = []
     for i, j in enumerate(index):
-        root, label, meshes = protos[j]
+        root, label, category, meshes = protos[j]
         rigid, stretch = zip(*(_rigid(c @ m[i] @ c_inv) for m in mats))
         track = Track(samples / fps, np.stack(rigid))
-        category = category_of(label, categories) if label else ""
         instance = ids.next() if category else 0
         for k, part in enumerate(_owner_meshes(root, meshes, c, stretch[0], tex_cache, textures)):
             objects.append(SceneObject(f"{where}[{i}]" + (f"#{k}" if k else ""), part, track, label, category, instance))
     return objects
+
+
+# One entry of a Tf error text: "Error in 'FUNCTION' at line N in file FILE.cpp : 'MESSAGE'".
+_TF_ENTRY = re.compile(r"Error in '[^']*' at line \d+ in file \S+ : '(.*?)'\s*(?=Error in '|\Z)", re.S)
+_PXR_NAMESPACE = re.compile(r"pxrInternal_v[\d_]+?__pxrReserved__(?:::|_)?")
+
+
+def _pxr_reason(err: Exception, path: str, limit: int = 200) -> str:
+    """The messages of a pxr error, for one line after ``PATH: cannot open USD stage:``.
+
+    The C++ locations, pxr's versioned namespace and USD's closing "Failed to open layer" (the
+    refusal says as much) are dropped; the file's own path, which the refusal starts with, is
+    replaced by "line L, column C" or "the file".
+    """
+    text = str(err)
+    messages = _TF_ENTRY.findall(text) or [text]
+    names = sorted({path, os.path.abspath(path), os.path.realpath(path)}, key=len, reverse=True)
+    out: list[str] = []
+    for msg in messages:
+        msg = _PXR_NAMESPACE.sub("", " ".join(msg.split()))
+        if not msg or msg.startswith("Failed to open layer"):
+            continue
+        for name in names:
+            msg = msg.replace(f"<{name}>", "the file").replace(f"@{name}@", "the file")
+            if msg.startswith(name + ":"):
+                msg = re.sub(r"^(\d+):(\d+):\s*", r"line \1, column \2: ", msg[len(name) + 1 :])
+        if msg not in out:
+            out.append(msg)
+    reason = "; ".join(out) or " ".join(_PXR_NAMESPACE.sub("", text).split()) or type(err).__name__
+    if len(reason) > limit:  # cut at a word, not in the middle of one
+        reason = reason[:limit].rsplit(" ", 1)[0] + " ..."
+    return reason
 
 
 def read_stage(
@@ -448,14 +500,14 @@ def read_stage(
         try:
             stage = Usd.Stage.Open(path)
         except Exception as err:  # pxr raises Tf.ErrorException with a multi-line text
-            raise DataError(f"{path}: cannot open USD stage ({' '.join(str(err).split())[:200]})") from None
+            raise DataError(f"{path}: cannot open USD stage: {_pxr_reason(err, path)}") from None
         if stage is None:
             raise DataError(f"{path}: cannot open USD stage")
     else:
         stage, path = source, source.GetRootLayer().identifier
     c, mpu, up = _stage_to_world(stage)
     codes, fps = _times(stage)
-    labels: dict[str, str] = {}
+    labels: dict[str, tuple[str, ...]] = {}
     groups: dict[str, dict] = {}
     textures: list[np.ndarray] = []
     tex_cache: dict[str, int] = {}
@@ -479,9 +531,9 @@ def read_stage(
         img = UsdGeom.Imageable(prim)
         if img.ComputeVisibility() == UsdGeom.Tokens.invisible or img.ComputePurpose() in (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy):
             continue
-        owner, label = _labelled_ancestor(prim, labels)
+        owner, owner_labels = _labelled_ancestor(prim, labels)
         owner = owner or prim
-        group = groups.setdefault(owner.GetPath().pathString, {"prim": owner, "label": label, "meshes": []})
+        group = groups.setdefault(owner.GetPath().pathString, {"prim": owner, "labels": owner_labels, "meshes": []})
         group["meshes"].append((prim, ppath))
     if ego_prim is not None:
         ego = stage.GetPrimAtPath(ego_prim)
@@ -500,8 +552,9 @@ def read_stage(
         owner = g["prim"]
         track, stretch = _track(owner, codes, fps, c, _is_animated(owner))
         parts = _owner_meshes(owner, g["meshes"], c, stretch, tex_cache, textures)
-        label = g["label"]
-        category = category_of(label, categories) if label else ""
+        # The label that decided the category names the object's semantic class, so a prim
+        # labelled ["vehicle", "truck"] shares its class with one labelled "truck".
+        label, category = _classify(g["labels"], categories)
         instance = ids.next(owner) if category else 0
         # One object, several textures: one mesh per texture, all under the same instance.
         for j, part in enumerate(parts):
@@ -565,44 +618,128 @@ def _box_index(scene: Scene):
     return tracks, np.array(centres).reshape(-1, 3), np.array(sizes).reshape(-1, 3), tuple(cats), np.array(insts, dtype=np.int64), static_world
 
 
+#: The lens-distortion schema vrkit reads (Omniverse ``omni.usd.schema.omni_lens_distortion``).
+_FTHETA_API = "OmniLensDistortionFthetaAPI"
+_LENS = "omni:lensdistortion:"
+#: That schema's fallbacks: what Omniverse renders with when a stage leaves an attribute unauthored.
+_FTHETA_FALLBACKS = {"nominalWidth": 1936.0, "nominalHeight": 1216.0, "opticalCenter": (970.9424, 600.3748), "maxFov": 200.0,
+                     "k0": 0.0, "k1": 0.00245, "k2": 0.0, "k3": 0.0, "k4": 0.0}
+
+
+def _lens_distortion(prim, path: str) -> str | None:
+    """``"ftheta"`` when the camera carries an f-theta lens distortion, ``None`` when it has none.
+
+    Any other lens-distortion schema or model would otherwise be read as a pinhole: refused.
+    """
+    # usd-core does not register Omniverse's schemas, and GetAppliedSchemas() leaves those out.
+    schemas = [n for n in prim.GetPrimTypeInfo().GetAppliedAPISchemas() if "lensdistortion" in n.lower()]
+    unknown = [n for n in schemas if n != _FTHETA_API]
+    if unknown:
+        raise DataError(f"{path}: lens distortion schema {unknown[0]} is not supported; vrkit reads {_FTHETA_API} only")
+    from pxr import Usd
+
+    attr = prim.GetAttribute(_LENS + "model")
+    model = str(attr.Get(Usd.TimeCode.EarliestTime())) if attr and attr.HasAuthoredValue() else None
+    if model is None and not schemas:
+        # Attributes without the schema or the model token: their namespace names the model.
+        spaces = sorted({a.GetName().split(":")[2] for a in prim.GetAttributes()
+                         if a.GetName().startswith(_LENS) and a.GetName().count(":") >= 3})
+        other = [n for n in spaces if n != "ftheta"]
+        if other:
+            raise DataError(f"{path}: lens distortion attributes {_LENS}{other[0]}:* (model {other[0]!r}) are not supported; "
+                            f"vrkit reads {_FTHETA_API} (model 'ftheta') only")
+        model = "ftheta" if spaces else None
+    if schemas and model is None:
+        model = "ftheta"
+    if model is not None and model != "ftheta":
+        raise DataError(f"{path}: lens distortion model {model!r} ({_LENS}model) is not supported; "
+                        f"vrkit reads {_FTHETA_API} (model 'ftheta') only")
+    return model
+
+
+def _ftheta(path: str, size: tuple[float, float], centre: tuple[float, float], poly: list[float], max_fov_deg: float,
+            width: int | None, names: tuple[str, str, str, str]):
+    """An f-theta camera from a nominal-size calibration, rescaled to ``width`` pixels.
+
+    ``centre`` is measured from the image's corner (pixel edges at integers), as Omniverse's
+    optical centre is; ``names`` are the attributes of the size, the constant and linear terms and
+    the whole lens, for the refusals.
+    """
+    from vrkit.rig.models import FThetaModel
+
+    nominal_w, nominal_h = size
+    if not (nominal_w > 0 and nominal_h > 0):  # also refuses NaN
+        raise DataError(f"{path}: f-theta camera needs a positive {names[0]}, got {nominal_w:g} x {nominal_h:g}")
+    if abs(poly[0]) > 1e-6:
+        raise DataError(f"{path}: {names[1]} must be 0 (vrkit's f-theta model puts the optical axis through the optical centre), "
+                        f"got {poly[0]:g}")
+    if not poly[1] > 0:
+        raise DataError(f"{path}: {names[2]} must be positive (angle grows with radius), got {poly[1]:g}")
+    w = int(width or round(nominal_w))
+    s = w / nominal_w
+    h = max(1, int(round(nominal_h * s)))
+    coeffs = [c / s**k for k, c in enumerate(poly)]
+    try:
+        model = FThetaModel(centre[0] * s - 0.5, centre[1] * s - 0.5, tuple(coeffs), min(math.radians(max_fov_deg), 2 * math.pi))
+    except RigError as err:
+        raise DataError(f"{path}: {names[3]}: {err}") from None
+    return model, w, h
+
+
 def camera_model(prim, width: int | None = None):
     """``(model, width, height)`` of a USD camera prim at ``width`` pixels (default: its nominal
     f-theta width, else 352), with square pixels as Omniverse assumes.
 
     Pinhole: ``fx = fy = focalLength / horizontalAperture * W`` (both in tenths of a scene unit, so
-    the ratio is unit-free); the aperture offsets move the principal point. f-theta
-    (``cameraProjectionType = fisheyePolynomial``): the backward polynomial ``fthetaPolyA..E``
-    over the nominal ``fthetaWidth x fthetaHeight`` image, rescaled to ``width``.
+    the ratio is unit-free); the aperture offsets move the principal point. f-theta: the
+    ``OmniLensDistortionFthetaAPI`` schema (``omni:lensdistortion:ftheta:k0..k5``, the backward
+    polynomial pixel distance -> radians over the nominal ``nominalWidth x nominalHeight`` image,
+    ``opticalCenter`` in those pixels, ``maxFov`` in degrees; unauthored values take the schema's
+    fallbacks), or the older ``cameraProjectionType = fisheyePolynomial`` attributes
+    (``fthetaPolyA..E``, ``fthetaWidth``, ...); either is rescaled to ``width``. Other lens
+    distortion schemas and projections are refused.
     """
-    from pxr import UsdGeom
+    from pxr import Usd, UsdGeom
 
-    from vrkit.rig.models import FThetaModel, PinholeModel
+    from vrkit.rig.models import PinholeModel
 
-    path = prim.GetPath().pathString
+    layer = prim.GetStage().GetRootLayer()
+    path = prim.GetPath().pathString if layer.anonymous else f"{layer.identifier}: {prim.GetPath()}"
     cam = UsdGeom.Camera(prim)
 
     def get(name, default=None):
         attr = prim.GetAttribute(name)
-        value = attr.Get() if attr else None
+        # A lens authored only as time samples has no default-time value: read the first sample.
+        value = attr.Get(Usd.TimeCode.EarliestTime()) if attr else None
         return default if value is None else value
 
     projection = str(get("cameraProjectionType", "pinhole"))
+    if _lens_distortion(prim, path) == "ftheta":
+        # The schema superseded cameraProjectionType; a camera that still names another lens
+        # there says two different things.
+        if projection not in ("pinhole", "", "fisheyePolynomial"):
+            raise DataError(f"{path}: cameraProjectionType {projection!r} contradicts the {_FTHETA_API} lens; author one of them")
+
+        def ftheta(key):
+            return get(f"{_LENS}ftheta:{key}", _FTHETA_FALLBACKS.get(key, 0.0))
+
+        try:
+            centre = tuple(float(v) for v in ftheta("opticalCenter"))
+        except (TypeError, ValueError):
+            centre = ()
+        if len(centre) != 2:
+            raise DataError(f"{path}: {_LENS}ftheta:opticalCenter must be 2 numbers (float2), got {ftheta('opticalCenter')!r:.60}")
+        # k5 is optional (exporters write it only when it is not 0).
+        poly = [float(ftheta(f"k{k}")) for k in range(6 if prim.HasAttribute(f"{_LENS}ftheta:k5") else 5)]
+        names = tuple(f"{_LENS}ftheta:{n}" for n in ("nominalWidth and nominalHeight", "k0", "k1", "k0..k5 and maxFov"))
+        return _ftheta(path, (float(ftheta("nominalWidth")), float(ftheta("nominalHeight"))), centre, poly,
+                       float(ftheta("maxFov")), width, names)
     if projection == "fisheyePolynomial":
-        nominal_w = float(get("fthetaWidth", 0) or 0)
-        nominal_h = float(get("fthetaHeight", 0) or 0)
-        if nominal_w <= 0 or nominal_h <= 0:
-            raise DataError(f"{path}: f-theta camera needs positive fthetaWidth and fthetaHeight")
-        poly = [float(get(f"fthetaPoly{k}", 0.0)) for k in "ABCDE"]
-        if poly[1] <= 0:
-            raise DataError(f"{path}: fthetaPolyB must be positive (angle grows with radius), got {poly[1]}")
-        max_fov = math.radians(float(get("fthetaMaxFov", 200.0)))
-        cx = float(get("fthetaCx", nominal_w / 2))
-        cy = float(get("fthetaCy", nominal_h / 2))
-        w = int(width or round(nominal_w))
-        s = w / nominal_w
-        h = max(1, int(round(nominal_h * s)))
-        coeffs = [c / s**k for k, c in enumerate(poly)]
-        return FThetaModel(cx * s - 0.5, cy * s - 0.5, tuple(coeffs), min(max_fov, 2 * math.pi)), w, h
+        size = (float(get("fthetaWidth", 0) or 0), float(get("fthetaHeight", 0) or 0))
+        poly = [float(get(f"fthetaPoly{k}", 0.0)) for k in "ABCDE" + ("F" if prim.HasAttribute("fthetaPolyF") else "")]
+        centre = (float(get("fthetaCx", size[0] / 2)), float(get("fthetaCy", size[1] / 2)))
+        return _ftheta(path, size, centre, poly, float(get("fthetaMaxFov", 200.0)), width,
+                       ("fthetaWidth and fthetaHeight", "fthetaPolyA", "fthetaPolyB", "fthetaPoly* and fthetaMaxFov"))
     if projection not in ("pinhole", ""):
         raise DataError(f"{path}: camera projection {projection!r} is not supported (pinhole or fisheyePolynomial)")
     if str(cam.GetProjectionAttr().Get() or "perspective") != "perspective":

@@ -163,18 +163,22 @@ class StageAuthor:
 
     # -- labels ---------------------------------------------------------------------------------
 
-    def label(self, path: str, label: str, *, form: str = "labels", instance: int | None = None) -> None:
-        """Give the prim at ``path`` a class label: ``form="labels"`` (OpenUSD SemanticsLabelsAPI)
-        or ``"legacy"`` (Omniverse ``semantic:Semantics:params:*``). ``instance`` is stored as
+    def label(self, path: str, label: str | Sequence[str], *, form: str = "labels", instance: int | None = None) -> None:
+        """Give the prim at ``path`` a class label, or several: ``form="labels"`` (OpenUSD
+        SemanticsLabelsAPI, one token array) or ``"legacy"`` (Omniverse ``semantic:<inst>:params:*``,
+        one instance per label: ``Semantics``, ``Semantics_01``, ...). ``instance`` is stored as
         ``vrkit:instance`` so ids stay stable."""
         from pxr import Sdf, UsdSemantics
 
         prim = self.stage.GetPrimAtPath(path)
+        labels = [label] if isinstance(label, str) else list(label)
         if form == "labels":
-            UsdSemantics.LabelsAPI.Apply(prim, "class").CreateLabelsAttr([label])
+            UsdSemantics.LabelsAPI.Apply(prim, "class").CreateLabelsAttr(labels)
         elif form == "legacy":
-            prim.CreateAttribute("semantic:Semantics:params:semanticType", Sdf.ValueTypeNames.String).Set("class")
-            prim.CreateAttribute("semantic:Semantics:params:semanticData", Sdf.ValueTypeNames.String).Set(label)
+            for k, text in enumerate(labels):
+                inst = "Semantics" if k == 0 else f"Semantics_{k:02d}"
+                prim.CreateAttribute(f"semantic:{inst}:params:semanticType", Sdf.ValueTypeNames.String).Set("class")
+                prim.CreateAttribute(f"semantic:{inst}:params:semanticData", Sdf.ValueTypeNames.String).Set(text)
         else:
             raise ValueError(f"label form must be 'labels' or 'legacy', got {form!r}")
         if instance is not None:
