@@ -284,6 +284,55 @@ def test_checkpoint_errors_are_one_line(recipe_file, tmp_path):
     assert str(ckpt) in str(err.value) and "\n" not in str(err.value)
 
 
+def _touch(path):
+    Path(path).write_text("pwned")
+
+
+class _RunsCode:
+    """Pickles as a call of _touch: what torch.load(weights_only=False) would execute."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (_touch, (str(self.marker),))
+
+
+def test_the_checkpoint_is_opened_and_checked_at_plan_time(recipe_file, tmp_path, monkeypatch):
+    state = BoringBEVModel(BEVGrid(x=(0.0, 16.0), y=(-8.0, 8.0), resolution=1.0), channels=4).state_dict()
+    torch.save(state, tmp_path / "plain.pt")
+    torch.save({"state_dict": {f"model.{k}": v for k, v in state.items()}, "epoch": 3}, tmp_path / "lightning.ckpt")
+    loads = []
+    real_load = torch.load
+    monkeypatch.setattr(torch, "load", lambda *a, **kw: loads.append(kw) or real_load(*a, **kw))
+    for name in ("plain.pt", "lightning.ckpt"):
+        recipe, _ = load(recipe_file, [f"model.checkpoint={tmp_path / name}", "train.max_steps=0"])
+        assert recipe.checkpoint.path == tmp_path / name
+    assert [(kw["weights_only"], kw["mmap"]) for kw in loads] == [(True, True)] * 2  # mapped, not read a second time
+
+    (tmp_path / "folder.pt").mkdir()
+    (tmp_path / "notes.pt").write_text("these are not weights\n")
+    whole = (tmp_path / "plain.pt").read_bytes()
+    (tmp_path / "cut.pt").write_bytes(whole[: len(whole) // 2])
+    marker = tmp_path / "pwned"
+    torch.save({"weight": torch.zeros(2), "extra": _RunsCode(marker)}, tmp_path / "unsafe.pt")
+    refusals = {
+        "folder.pt": r"is a folder; expected a weights file",
+        "missing.pt": r"cannot read .*missing\.pt.*No such file",
+        "notes.pt": r"notes\.pt: not a torch weights file; expected a file written by torch\.save",
+        "cut.pt": r"cut\.pt: not a torch weights file \(PytorchStreamReader failed reading zip archive",
+        "unsafe.pt": r"unsafe\.pt: unsafe checkpoint: loading it would run code \(it pickles [\w.]*_touch\)",
+    }
+    for name, message in refusals.items():
+        with pytest.raises(ConfigError, match=rf"^--set: model\.checkpoint: .*{message}") as err:
+            load(recipe_file, [f"model.checkpoint={tmp_path / name}"])
+        assert "\n" not in str(err.value), name
+    assert not marker.exists()  # refused, never executed
+    if Path("/dev/zero").exists():  # hashing a device would never end
+        with pytest.raises(ConfigError, match=r"model\.checkpoint: '/dev/zero' is not a regular file"):
+            load(recipe_file, ["model.checkpoint=/dev/zero"])
+
+
 def test_load_weights_reads_vrkit_lightning_and_plain_formats(tmp_path):
     grid = BEVGrid(x=(0.0, 8.0), y=(-4.0, 4.0), resolution=1.0)
     torch.manual_seed(0)
@@ -304,7 +353,7 @@ def test_load_weights_reads_vrkit_lightning_and_plain_formats(tmp_path):
     with pytest.raises(DataError, match="weights of model 'boring', but the recipe's model is 'lss'"):
         load_weights(BoringBEVModel(grid, channels=4), tmp_path / "vrkit.pt", expected="lss")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(DataError, match="not a weights file"):
+    with pytest.raises(DataError, match="not a torch weights file"):
         read_state_dict(tmp_path / "junk.pt")
 
 

@@ -282,9 +282,9 @@ def export_nuscenes(
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
+    bar = None
     try:
         writer = _Writer(tmp, image_format, jpeg_quality)
-        bar = None
         if progress:
             from tqdm import tqdm
 
@@ -312,6 +312,8 @@ def export_nuscenes(
         else:
             os.replace(tmp, out)
     finally:
+        if bar is not None:  # closing twice is harmless; on failure it ends the bar's line before the error
+            bar.close()
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return out

@@ -395,13 +395,25 @@ def _seeds(cfg: dict, ctx: Context) -> tuple[int, ...]:
 
 
 def _checkpoint(value: str | None, ctx: Context) -> Checkpoint | None:
+    """The weights file, opened now: a folder, a text file or a pickle that would run code fails
+    here in one line, not in the train stage after the data is prepared."""
     if value is None:
         return None
+    where = ("model", "checkpoint")
     path = Path(value).expanduser().resolve()
-    return Checkpoint(path, _sha256(path, ctx, ("model", "checkpoint"), "a weights file (model.pt or .ckpt)"))
+    sha256 = _sha256(path, ctx, where, "a weights file (model.pt or .ckpt)")
+    from vrkit.training.checkpoint import read_state_dict
+
+    try:
+        read_state_dict(path, mmap=True)  # mapped, not read: the hash above already read the file once
+    except VrkitError as err:
+        raise ctx.error(where, str(err)) from None
+    return Checkpoint(path, sha256)
 
 
 def _sha256(path: Path, ctx: Context, where: tuple, expected: str) -> str:
+    if path.exists() and not path.is_file() and not path.is_dir():  # a device or a pipe: hashing it never ends
+        raise ctx.error(where, f"{str(path)!r} is not a regular file; expected {expected}")
     try:
         return file_sha256(path)
     except IsADirectoryError:

@@ -4,7 +4,9 @@ Each stage's output is a folder ``<out>/stages/<kind>/<slug>-<key>/`` (see
 :mod:`vrkit.runner.store`) written atomically with a ``done.json`` marker last. A stage whose
 key already has a finished folder is reused, so a second run of the same recipe only rewrites
 the report, an interrupted run resumes at the first unfinished stage, and changing one recipe
-section reruns exactly the stages whose keys change (the plan's keys hash every input).
+section reruns exactly the stages whose keys change (the plan's keys hash every input). Two runs
+of the same recipe into one folder at once share the work: each stage is computed under a lock,
+and the run that waited for it reuses the other's output (:meth:`StageStore.run`).
 
 ``--only PATTERN`` (``plan.select``) runs just the chosen stages; their dependencies must be
 finished already (in the same output folder) unless ``--with-deps`` brings them into the plan.
@@ -19,6 +21,7 @@ Example:
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 import time
@@ -156,35 +159,37 @@ def execute(
             progress.finish(stage.kind, time.perf_counter() - start, note)
             ran.append(stage.id)
             continue
-        tmp = store.begin(stage.kind, stage.id, stage.key)
-        ctx = StageContext(recipe, stage, {d: folders[d] for d in stage.deps}, tmp, progress.update, adapters=adapters)
-        try:
-            summary = RUNNERS[stage.kind](ctx)
-        except OSError as err:
-            store.abort(tmp)
-            raise os_error(err, tmp.parent) from None
-        except PluginFailure as err:
-            store.abort(tmp)
-            raise PluginFailure(f"stage {stage.id}: {err} ({_write_log(out, stage, err)})") from None
-        except VrkitError:
-            store.abort(tmp)
-            raise
-        except Exception as err:  # a bug in plugin (or vrkit) code: one line here, the traceback in a file
-            store.abort(tmp)
-            raise _failure(recipe, stage, err, out) from None
-        except BaseException:
-            store.abort(tmp)
-            raise
-        seconds = time.perf_counter() - start
-        folders[stage.id] = store.commit(tmp, stage.kind, stage.id, stage.key,
-                                         {"deps": list(stage.deps), "seconds": round(seconds, 3),
-                                          "info": _plain(stage.info), "summary": _plain(summary)})
-        progress.finish(stage.kind, seconds)
-        ran.append(stage.id)
+        folders[stage.id], computed = store.run(stage.kind, stage.id, stage.key,
+                                                functools.partial(_compute, recipe, stage, folders, progress, adapters, out))
+        if computed:
+            ran.append(stage.id)
+            progress.finish(stage.kind, time.perf_counter() - start)
+        else:  # another run of the same recipe computed it while this one waited
+            reused.append(stage.id)
+            progress.finish(stage.kind, time.perf_counter() - start, "computed by another run, reused")
     total = time.perf_counter() - t0
     if not quiet:
         progress._print(f"finished {len(ran)} stage(s), reused {len(reused)}, in {format_seconds(total)}; outputs in {out}")
     return RunSummary(ran=ran, reused=reused, seconds=total)
+
+
+def _compute(recipe: Recipe, stage: Stage, folders: dict[str, Path], progress: Progress, adapters: dict[str, Any],
+             out: Path, tmp: Path) -> dict[str, Any]:
+    """Run ``stage`` into ``tmp`` (the store discards it on failure); return its ``done.json`` record."""
+    start = time.perf_counter()
+    ctx = StageContext(recipe, stage, {d: folders[d] for d in stage.deps}, tmp, progress.update, adapters=adapters)
+    try:
+        summary = RUNNERS[stage.kind](ctx)
+    except OSError as err:
+        raise os_error(err, tmp.parent) from None
+    except PluginFailure as err:
+        raise PluginFailure(f"stage {stage.id}: {err} ({_write_log(out, stage, err)})") from None
+    except VrkitError:
+        raise
+    except Exception as err:  # a bug in plugin (or vrkit) code: one line here, the traceback in a file
+        raise _failure(recipe, stage, err, out) from None
+    return {"deps": list(stage.deps), "seconds": round(time.perf_counter() - start, 3),
+            "info": _plain(stage.info), "summary": _plain(summary)}
 
 
 LOGS_DIR = "logs"

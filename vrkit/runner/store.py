@@ -18,10 +18,18 @@ missing or differs from the size and hash ``done.json`` recorded (truncated by a
 zeroed, hand-edited), is reported in one line and removed, and the stage runs again, as do the
 stages that read it (:attr:`StageStore.damaged`). Hashes are computed once per file state: a file
 whose size and modification time are unchanged since it was last verified is not read again.
+
+Concurrent runs of one recipe (two terminals, or ``--only`` jobs on one output folder) share the
+work: :meth:`StageStore.run` computes a stage under a lock per stage key
+(``<out>/stages/.locks/<key>``, ``fcntl.flock``), so a second run waits for the first and then
+reuses its finished folder. The operating system releases the lock when its holder exits or is
+killed, so a dead run never blocks a live one. Where ``fcntl`` is missing (Windows), or the file
+system refuses locks, runs do not wait: both compute, and the first to commit wins.
 """
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import os
@@ -30,7 +38,12 @@ import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Iterator
+
+try:
+    import fcntl
+except ImportError:  # not POSIX: no stage locks (see the module docstring)
+    fcntl = None  # type: ignore[assignment]
 
 from vrkit.cache import atomic_write_text, file_sha256
 from vrkit.errors import VrkitError
@@ -38,6 +51,9 @@ from vrkit.errors import VrkitError
 __all__ = ["StageStore", "OutputError", "DONE", "slug"]
 
 DONE = "done.json"
+#: Lock files, one per stage key; kept (empty but for the holder's pid), because removing one that
+#: a waiting run has open would let a third run lock a new file of the same name at the same time.
+LOCKS = ".locks"
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.+\-@]+")
 _counter = itertools.count()
 
@@ -174,6 +190,61 @@ class StageStore:
 
     def abort(self, tmp: Path) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
+
+    @contextlib.contextmanager
+    def lock(self, key: str, stage_id: str = "") -> Iterator[bool]:
+        """Hold the lock of the stage ``key`` for the ``with`` block; yields whether another run
+        held it first (this one waited, logging one line). Without ``fcntl``, yields False at once."""
+        if fcntl is None:
+            yield False
+            return
+        path = self.root / LOCKS / key
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as err:
+            raise os_error(err, path.parent) from None
+        try:
+            locked, waited = True, False
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                waited = True
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+                self._warn(f"vrkit: stage {stage_id or key} is being computed by another run (pid {holder}); "
+                           f"waiting for it, to reuse its result (lock {path})")
+                fcntl.flock(fd, fcntl.LOCK_EX)
+            except OSError:  # a file system without locks (some network mounts): run unlocked
+                locked = False
+            if locked:  # for the line a waiting run logs
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            yield waited
+        finally:
+            os.close(fd)  # releases the lock
+
+    def run(self, kind: str, stage_id: str, key: str, body: Callable[[Path], dict[str, Any]]) -> tuple[Path, bool]:
+        """The stage's finished folder, computed once however many runs ask for it at the same time.
+
+        Under the stage's lock: a finished, intact folder of ``key`` (another run's, if this one
+        waited) is returned as it is; otherwise ``body(tmp)`` writes the outputs into a fresh
+        temporary folder and returns the ``done.json`` record, and the folder is committed. If
+        ``body`` raises, nothing is kept and the lock is released for the next run to try.
+
+        Returns:
+            ``(folder, computed)``: ``computed`` is False when the folder was already finished.
+        """
+        with self.lock(key, stage_id):
+            found = self.find(key, kind)
+            if found is not None:
+                return found, False
+            tmp = self.begin(kind, stage_id, key)
+            try:
+                record = body(tmp)
+            except BaseException:
+                self.abort(tmp)
+                raise
+            return self.commit(tmp, kind, stage_id, key, record), True
 
     def clean_stale(self, max_age_s: float = 0.0) -> int:
         """Remove temporary folders left by interrupted runs of this machine's dead processes."""

@@ -10,6 +10,9 @@ Three formats are read, all with ``torch.load(weights_only=True)`` (no pickled c
 
 from __future__ import annotations
 
+import pickle
+import re
+import zipfile
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -24,20 +27,34 @@ __all__ = ["load_weights", "read_state_dict"]
 _TASK_PREFIX = "model."
 
 
-def read_state_dict(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+def read_state_dict(path: str | Path, *, mmap: bool = False) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """``(state_dict, vrkit_model metadata or {})`` of a weights file in any of the module's formats.
 
+    Args:
+        path: the weights file.
+        mmap: map the tensors instead of reading them (for checking a file without loading it;
+            only files in torch's zip format can be mapped, older ones are read whole).
+
     Raises:
-        DataError: the file is missing, unreadable, or holds no tensors.
+        DataError: the file is missing, not torch weights (a text file, a truncated file), needs
+            code other than tensors to load (refused, never run), or holds no tensors.
     """
     path = Path(path)
     try:
-        blob = torch.load(path, weights_only=True, map_location="cpu")
+        blob = torch.load(path, weights_only=True, map_location="cpu", mmap=mmap and zipfile.is_zipfile(path))
     except FileNotFoundError:
         raise DataError(f"{path}: checkpoint not found") from None
-    except Exception as err:  # a foreign pickle or a truncated file: one line, not a traceback
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise DataError(f"{path}: not a weights file torch can load safely ({first[:160]})") from None
+    except Exception as err:  # one line, not a traceback
+        text = str(err)
+        # The weights-only unpickler names the class or function a pickle would have called.
+        name = re.search(r"GLOBAL ([\w.]+)", text) if isinstance(err, pickle.UnpicklingError) else None
+        if name:
+            raise DataError(f"{path}: unsafe checkpoint: loading it would run code (it pickles {name.group(1)}); vrkit "
+                            "loads only tensors (torch.load with weights_only=True), so save the model's state_dict "
+                            "instead") from None
+        # torch's zip reader says what is wrong (a truncated file); a text file only gives a KeyError.
+        detail = f" ({_first_sentence(text)})" if isinstance(err, RuntimeError) and text.strip() else ""
+        raise DataError(f"{path}: not a torch weights file{detail}; expected a file written by torch.save") from None
     meta: dict[str, Any] = {}
     if isinstance(blob, Mapping) and isinstance(blob.get("state_dict"), Mapping):
         meta = dict(blob.get("vrkit_model") or {})
@@ -90,6 +107,10 @@ def load_weights(model: nn.Module, path: str | Path, *, expected: str | None = N
     except DataError as err:  # a model's own consistency check (e.g. the grid a checkpoint was trained on)
         raise DataError(f"{path}: {err}") from None
     return model
+
+
+def _first_sentence(text: str) -> str:
+    return " ".join(text.split()).split(". ")[0][:160]
 
 
 def _fit_hint(model: nn.Module, state: Mapping[str, Any]) -> str:
