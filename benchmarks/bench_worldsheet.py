@@ -1,21 +1,26 @@
 """Worldsheet speed at 352x128: transform throughput, training step time, the renderer's share.
 
-Measured in this process, same images, same device:
+Measured in this process, same images, same device, in wall-clock time; each figure is the median
+and the range (min-max) of ``--repeats`` runs after a warm-up, and things that are compared take
+turns run by run, so a busy machine slows them alike:
 - transform throughput (frames/s) of ``WorldsheetSynthesizer.synthesize`` (network + mesh render)
   and of ``DepthMeshSynthesizer`` (mesh render only), beside ``HomographySynthesizer`` (the
-  baseline) for a pitch -5 deg, height +0.2 m rig change;
+  baseline, its sampling grid cached after the warm-up) for a pitch -5 deg, height +0.2 m rig
+  change, interleaved, with worldsheet's time over homography's per round;
 - one training step (paper Eq. 1-2: two neighbours rendered into frame n, SSIM + ML + AM, and LS
   with a synthetic sparse lidar) at batch ``--batch``;
 - the lattice-mesh renderer's forward + backward against the network's forward + backward on the
-  same step's images (the issue's rule: the renderer must take less time than the network).
+  same step's images, interleaved, their ratio per round (the issue's rule: the renderer must take
+  less time than the network, judged on the median ratio).
 
-Run: ``.venv/bin/python benchmarks/bench_worldsheet.py [--repeats 3] [--batch 4] [--rows 17 --cols 33]``
+Run: ``.venv/bin/python benchmarks/bench_worldsheet.py [--repeats 5] [--batch 4] [--rows 17 --cols 33]``
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import statistics
 import time
 
 import torch
@@ -27,26 +32,29 @@ from vrkit_worldsheet.geometry import render_lattice
 from vrkit_worldsheet.training import SequenceTriplets, WorldsheetModule, _collate
 
 
-def _time(fn, repeats: int) -> float:
-    """Fastest of ``repeats`` runs after a warm-up: on a shared machine the minimum is the least noisy."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+def _interleaved(fns: dict, repeats: int) -> dict[str, list[float]]:
+    """Wall seconds of each call over ``repeats`` rounds after a warm-up round, the functions
+    taking turns so that on a shared machine each sees the same load."""
+    for fn in fns.values():
         fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
+    times = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return times
 
 
-def _time_once(fn) -> float:
-    start = time.perf_counter()
-    fn()
-    return time.perf_counter() - start
+def _spread(ts: list[float], scale: float = 1.0, fmt: str = ".1f") -> str:
+    """``median [min-max]`` of ``ts`` times ``scale``."""
+    v = sorted(x * scale for x in ts)
+    return f"{statistics.median(v):{fmt}} [{v[0]:{fmt}}-{v[-1]:{fmt}}]"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--width", type=int, default=352)
     parser.add_argument("--height", type=int, default=128)
@@ -65,9 +73,11 @@ def main() -> None:
     depth = torch.full((1, 1, H, W), 12.0)
     depth_frame = frames[1].replace(depth=depth)
 
-    t_ws = _time(lambda: ws.synthesize(frames[1], target), args.repeats)
-    t_mesh = _time(lambda: mesh.synthesize(depth_frame, target), args.repeats)
-    t_h = _time(lambda: homography.synthesize(frames[1], target), args.repeats)
+    transforms = _interleaved({
+        "worldsheet": lambda: ws.synthesize(frames[1], target),
+        "mesh": lambda: mesh.synthesize(depth_frame, target),
+        "homography": lambda: homography.synthesize(frames[1], target),
+    }, args.repeats)
 
     # One training step with every switch on; a synthetic lidar (every 4th pixel of every 4th row).
     triplets = SequenceTriplets(frames, ws.depth_masks)
@@ -87,7 +97,7 @@ def main() -> None:
         loss.backward()
         opt.step()
 
-    t_step = _time(step, args.repeats)
+    t_step = _interleaved({"step": step}, args.repeats)["step"]
 
     # The step's network and renderer parts alone, on the step's 2B source images.
     src = batch["sources"].reshape(-1, 3, H, W)
@@ -107,21 +117,23 @@ def main() -> None:
         out = render_lattice(src, d, o, models, models, poses, (H, W))
         (out.image.sum() + out.depth.sum()).backward()
 
-    # Interleaved, so both see the same load on a shared machine.
-    network(), renderer()
-    t_net, t_render = math.inf, math.inf
-    for _ in range(args.repeats):
-        t_net = min(t_net, _time_once(network))
-        t_render = min(t_render, _time_once(renderer))
+    parts = _interleaved({"network": network, "renderer": renderer}, args.repeats)
+    t_net, t_render = parts["network"], parts["renderer"]
+    # Ratios per round: both halves of a round saw the same load.
+    share = [r / n for r, n in zip(t_render, t_net)]
+    slower = [w / h for w, h in zip(transforms["worldsheet"], transforms["homography"])]
+    fps = {name: [1 / t for t in ts] for name, ts in transforms.items()}
 
-    print(f"cpu, {torch.get_num_threads()} threads, {W}x{H}, Worldsheet lattice {args.rows}x{args.cols}, best of {args.repeats}")
-    print(f"transform: worldsheet {1 / t_ws:7.1f} frames/s | mesh (known depth) {1 / t_mesh:7.1f} frames/s | "
-          f"homography {1 / t_h:7.1f} frames/s (worldsheet is {t_ws / t_h:.1f}x slower than homography)")
-    print(f"training step (batch {B}, SSIM+ML+AM+LS): {t_step * 1000:8.0f} ms")
-    print(f"network fwd+bwd on {2 * B} images: {t_net * 1000:8.0f} ms | renderer fwd+bwd (one render of {2 * B}): "
-          f"{t_render * 1000:8.0f} ms | renderer / network = {t_render / t_net:.2f} "
-          f"({'renderer faster: met' if t_render < t_net else 'NOT met'})")
-    print(f"renderer share of a step (2 renders with LS: into frame n and into the own view): {2 * t_render / t_step:.0%}")
+    print(f"cpu, {torch.get_num_threads()} threads, {W}x{H}, Worldsheet lattice {args.rows}x{args.cols}; "
+          f"wall clock, median [min-max] of {args.repeats} runs (interleaved where compared)")
+    print(f"transform frames/s: worldsheet {_spread(fps['worldsheet'])} | mesh (known depth) {_spread(fps['mesh'])} | "
+          f"homography {_spread(fps['homography'])}; worldsheet / homography time {_spread(slower)}x")
+    print(f"training step (batch {B}, SSIM+ML+AM+LS): {_spread(t_step, 1000, '.0f')} ms")
+    print(f"network fwd+bwd on {2 * B} images: {_spread(t_net, 1000, '.0f')} ms | renderer fwd+bwd (one render of {2 * B}): "
+          f"{_spread(t_render, 1000, '.0f')} ms | renderer / network = {_spread(share, fmt='.2f')} "
+          f"({'renderer faster: met' if statistics.median(share) < 1 else 'NOT met'}, on the median)")
+    print(f"renderer share of a step (2 renders with LS: into frame n and into the own view): "
+          f"{2 * statistics.median(t_render) / statistics.median(t_step):.0%} (medians)")
 
 
 if __name__ == "__main__":
