@@ -1,4 +1,4 @@
-"""Suite-wide isolation: every test session gets its own empty vrkit cache.
+"""Suite-wide isolation: every test session gets its own empty vrkit cache, and renders in-process.
 
 Renders, generated data sets and stage outputs are cached under ``$VRKIT_CACHE``; sharing the
 user's cache would let one run's leftovers hide a bug (or a slow path) in the next.
@@ -12,6 +12,9 @@ import torch
 def _isolated_vrkit_cache(tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setenv("VRKIT_CACHE", str(tmp_path_factory.mktemp("vrkit-cache")))
+    # Runs render in this process: a tiny test scene costs less than starting a render worker
+    # (tests/test_render_ahead.py runs the worker pool itself).
+    mp.setenv("VRKIT_JOBS", "1")
     yield
     mp.undo()
 

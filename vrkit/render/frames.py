@@ -23,7 +23,8 @@ from vrkit.render.lidar import Lidar, sparse_depth
 from vrkit.render.renderer import Renderer
 from vrkit.render.usd import StageContents, boxes_at
 
-__all__ = ["RENDER_VERSION", "FrameSettings", "FrameEntry", "RenderedFrames", "render_arrays", "frame_from_arrays", "SceneLoader"]
+__all__ = ["RENDER_VERSION", "FrameSettings", "FrameEntry", "RenderedFrames", "render_arrays", "frame_from_arrays", "SceneLoader",
+           "render_ahead"]
 
 #: Bump when rendering changes what a cached frame contains.
 RENDER_VERSION = "render-2"
@@ -205,15 +206,7 @@ class RenderedFrames(Sequence[Frame]):
                     return {name: data[name] for name in data.files}
             except (OSError, ValueError):
                 pass  # a damaged cache entry is rendered again
-        e = self.entries[k]
-        contents, renderer = self.loader(e.scene, self.settings.shadows)
-        ego = contents.scene.ego.at(e.time) if contents.scene.ego is not None else np.eye(4)
-        arrays = render_arrays(renderer, e.rig, e.time, ego, self.settings)
-        if self.settings.cache:
-            buf = io.BytesIO()
-            np.savez(buf, **arrays)
-            atomic_write_bytes(path, buf.getvalue())
-        return arrays
+        return _render_entry(self.loader, self.entries[k], self.settings, path if self.settings.cache else None)
 
     def __getitem__(self, k):  # type: ignore[override]
         if isinstance(k, slice):
@@ -231,3 +224,104 @@ class RenderedFrames(Sequence[Frame]):
 
         for k in tqdm(range(len(self)), desc=f"render {self.namespace}", unit="frame", disable=not progress):
             self.arrays(k)
+
+    def missing(self) -> list[int]:
+        """Indices of the frames not in the render cache yet (all of them when caching is off)."""
+        return [k for k in range(len(self)) if not (self.settings.cache and self.cache_path(k).is_file())]
+
+
+def _render_entry(loader: SceneLoader, e: FrameEntry, settings: FrameSettings, path) -> dict[str, np.ndarray]:
+    """Render one frame; store its arrays at ``path`` (None: not cached)."""
+    contents, renderer = loader(e.scene, settings.shadows)
+    ego = contents.scene.ego.at(e.time) if contents.scene.ego is not None else np.eye(4)
+    arrays = render_arrays(renderer, e.rig, e.time, ego, settings)
+    if path is not None:
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        atomic_write_bytes(path, buf.getvalue())
+    return arrays
+
+
+#: One scene's uncached frames, across every frame set that shows it: ``(loader, [(entry, settings, path)])``.
+_SceneJob = tuple[SceneLoader, list[tuple[FrameEntry, FrameSettings, Any]]]
+
+
+def _render_scene(job: _SceneJob) -> int:
+    loader, items = job
+    for entry, settings, path in items:
+        _render_entry(loader, entry, settings, path)
+    return len(items)
+
+
+def _worker_init() -> None:
+    # One torch thread per worker: the workers already fill the cores, and the renderer's torch
+    # work (camera rays) is tiny.
+    torch.set_num_threads(1)
+
+
+def render_ahead(sets: Sequence[RenderedFrames], workers: int = 1, progress: Callable[[int, int], None] | None = None) -> tuple[int, int]:
+    """Render into the cache every frame of ``sets`` that is not there yet, scene by scene.
+
+    Reading a scene and building its BVH costs as much as rendering dozens of frames, and the
+    frame sets of a run (one per rig and split) show the same scenes: each scene is loaded once
+    for all of them. With ``workers > 1`` scenes render in that many processes (spawned: a forked
+    child would inherit the parent's Embree and OpenMP threads, which do not survive a fork).
+    Frames are written where :meth:`RenderedFrames.arrays` finds them, each atomically, so an
+    interrupted pass loses nothing already written.
+
+    Args:
+        sets: frame sets with caching on (others are skipped: their frames render when read).
+        workers: processes; 1 renders in this one.
+        progress: called with ``(frames done, frames to do)`` after each scene.
+
+    Returns:
+        ``(frames rendered, scenes loaded)``.
+    """
+    import pickle
+
+    jobs: dict[tuple, _SceneJob] = {}
+    for frames in sets:
+        if not frames.settings.cache:
+            continue
+        for k in frames.missing():
+            e = frames.entries[k]
+            key = (id(frames.loader), stable_hash(e.scene), frames.settings.shadows)
+            jobs.setdefault(key, (frames.loader, []))[1].append((e, frames.settings, frames.cache_path(k)))
+    todo = sorted(jobs.values(), key=lambda job: -len(job[1]))  # the longest scenes first: the pool's tail is short
+    total = sum(len(items) for _, items in todo)
+    done = 0
+    if workers > 1 and len(todo) > 1:
+        try:
+            pickle.dumps(todo[0])
+        except Exception:  # noqa: BLE001 - a loader that cannot travel renders here
+            workers = 1
+    if workers <= 1 or len(todo) <= 1:
+        for job in todo:
+            done += _render_scene(job)
+            if progress:
+                progress(done, total)
+        return done, len(todo)
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    failed: list[_SceneJob] = []
+    with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_worker_init) as pool:
+        futures = {pool.submit(_render_scene, job): job for job in todo}
+        for future in as_completed(futures):
+            try:
+                done += future.result()
+            except Exception:  # noqa: BLE001 - rendered again here, where its error (if any) is raised as it is
+                failed.append(futures[future])
+                continue
+            if progress:
+                progress(done, total)
+    if failed:
+        import warnings
+
+        warnings.warn(f"{len(failed)} of {len(todo)} scene(s) failed in a render worker; rendering them in this process", RuntimeWarning, stacklevel=2)
+    for job in failed:
+        done += _render_scene(job)
+        if progress:
+            progress(done, total)
+    return done, len(todo)

@@ -1,0 +1,54 @@
+"""Rendering ahead of the prepare stages: each scene loaded once for every rig, optionally in worker processes."""
+
+import warnings
+
+import numpy as np
+
+from vrkit.render.frames import SceneLoader, render_ahead
+from vrkit_procedural import ProceduralWorld
+
+
+def _world(cache, monkeypatch):
+    monkeypatch.setenv("VRKIT_CACHE", str(cache))
+    return ProceduralWorld(scenes={"train": 1, "test": 2}, towns={"train": 1, "test": 1}, frames_per_scene=2, lidar=False,
+                           image_size=(48, 32), blocks=1)
+
+
+def test_each_scene_is_loaded_once_for_every_rig_that_sees_it(tmp_path, monkeypatch):
+    world = _world(tmp_path, monkeypatch)
+    rig = world.source_rig()
+    sets = [world.frames("test", rig), world.frames("test", rig.perturb(pitch=0.05))]
+    sets[0].loader._memo.clear()
+    loads = []
+    load = SceneLoader.__call__
+
+    def counting(self, key, shadows=True):
+        loads.append(str(key))
+        return load(self, key, shadows)
+
+    monkeypatch.setattr(SceneLoader, "__call__", counting)
+    assert render_ahead(sets, workers=1) == (8, 2)  # 2 rigs x 2 scenes x 2 frames, in 2 scene jobs
+    assert all(not f.missing() for f in sets)
+    # scene by scene: the loader is asked for scene A four times, then scene B four times
+    assert len(loads) == 8 and loads[:4] == [loads[0]] * 4 and loads[4:] == [loads[4]] * 4 and loads[0] != loads[4]
+    assert render_ahead(sets, workers=1) == (0, 0)  # everything cached: nothing to do
+
+
+def test_worker_processes_render_the_same_frames(tmp_path, monkeypatch):
+    world = _world(tmp_path / "here", monkeypatch)
+    frames = world.frames("test", world.source_rig())
+    expected = [frames.arrays(k) for k in range(len(frames))]
+    world = _world(tmp_path / "workers", monkeypatch)
+    frames = world.frames("test", world.source_rig())
+    assert len(frames.missing()) == 4
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert render_ahead([frames], workers=2) == (4, 2)
+    fallbacks = [w for w in caught if "render worker" in str(w.message)]
+    assert not fallbacks, fallbacks[0].message  # the workers rendered, not this process
+    assert not frames.missing()
+    for k, want in enumerate(expected):
+        got = frames.arrays(k)
+        assert got.keys() == want.keys()
+        for name in want:
+            np.testing.assert_array_equal(got[name], want[name], err_msg=name)
