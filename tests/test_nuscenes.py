@@ -327,10 +327,71 @@ def test_missing_image_fails_at_read_or_is_skipped(copy, capsys):
 def test_bad_lidar_file(copy):
     sds = json.loads((copy / V / "sample_data.json").read_text())
     lidar = next(sd for sd in sds if "LIDAR_TOP" in sd["filename"] and "train" in sd["filename"])
-    (copy / lidar["filename"]).write_bytes(b"\0" * 12)
-    with pytest.raises(DataError, match="holds 3 floats, expected a multiple of 5"):
+    (copy / lidar["filename"]).write_bytes(b"\0" * 22)  # one point and a cut-off float: not read as one point
+    with pytest.raises(DataError, match="holds 22 bytes, expected a multiple of 20"):
         _adapter(copy).frames("train")[0]
     assert _adapter(copy, lidar=False).frames("train")[0].lidar_points is None
+
+
+def _damage(root, kind: str) -> tuple[str, str]:
+    """Damage the middle val frame: ``(its sample token, the file the error must name)``."""
+    token = _adapter(root).frames("val").tokens()[1]
+    sds = [sd for sd in json.loads((root / V / "sample_data.json").read_text()) if sd["sample_token"] == token]
+    camera = next(sd for sd in sds if "__CAM_FRONT__" in sd["filename"])
+    lidar = next(sd for sd in sds if "__LIDAR_TOP__" in sd["filename"])
+    if kind == "ego_pose":  # the reference (LIDAR_TOP) pose: a rotation that is not a unit quaternion
+        _edit(root, "ego_pose", lambda rows: next(r for r in rows if r["token"] == lidar["ego_pose_token"]).update(rotation=[0.5, 0, 0, 0]))
+        return token, str(root / V / "ego_pose.json")
+    if kind == "nan_pose":
+        _edit(root, "ego_pose", lambda rows: next(r for r in rows if r["token"] == camera["ego_pose_token"]).update(translation=[float("nan"), 0, 0]))
+        return token, str(root / V / "ego_pose.json")
+    if kind == "lidar":  # cut off mid-point
+        path = root / lidar["filename"]
+        path.write_bytes(path.read_bytes()[:-6])
+        return token, lidar["filename"]
+    assert kind == "image"
+    import cv2
+
+    cv2.imwrite(str(root / camera["filename"]), np.zeros((18, 32, 3), np.uint8))  # the table says 64x36
+    return token, camera["filename"]
+
+
+@pytest.mark.parametrize("kind", ["ego_pose", "nan_pose", "lidar", "image"])
+def test_skip_bad_frames_skips_what_it_promises(copy, capsys, kind):
+    token, file = _damage(copy, kind)
+    # Without skip_bad_frames: reading the frame fails in one line naming the frame and the file.
+    frames = _adapter(copy).frames("val")
+    frames[0], frames[2]
+    with pytest.raises(DataError) as err:
+        frames[1]
+    message = str(err.value)
+    assert f"frame {token}" in message and file in message and "\n" not in message
+    # With it: the frame is left out when the split is indexed, before any frame is read.
+    data = _adapter(copy, skip_bad_frames=True)
+    frames = data.frames("val")
+    assert frames.tokens() == [t for t in _adapter(copy).frames("val").tokens() if t != token]
+    assert [tok for tok, _ in data.skipped] == [token]
+    line = capsys.readouterr().err
+    assert f"nuscenes: skipped 1 of 3 frame(s) of split 'val' with bad data; first: frame {token}" in line and file in line
+    assert all(frames[k].images.shape[-2:] == (36, 64) for k in range(len(frames)))
+    assert len(data.frames("train")) == 3
+
+
+def test_image_size_reads_png_and_jpeg_headers(tmp_path):
+    import cv2
+
+    from vrkit_nuscenes.reader import image_size
+
+    pixels = np.zeros((37, 61, 3), np.uint8)
+    cv2.imwrite(str(tmp_path / "a.png"), pixels)
+    cv2.imwrite(str(tmp_path / "a.jpg"), pixels)
+    cv2.imwrite(str(tmp_path / "p.jpg"), pixels, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
+    assert image_size(tmp_path / "a.png") == image_size(tmp_path / "a.jpg") == image_size(tmp_path / "p.jpg") == (61, 37)
+    (tmp_path / "cut.jpg").write_bytes((tmp_path / "a.jpg").read_bytes()[:30])
+    (tmp_path / "empty.png").write_bytes(b"")
+    cv2.imwrite(str(tmp_path / "a.bmp"), pixels)
+    assert image_size(tmp_path / "cut.jpg") is None and image_size(tmp_path / "empty.png") is None  # the caller decodes
+    assert image_size(tmp_path / "a.bmp") is None
 
 
 # -- the CLI --------------------------------------------------------------------------------------
@@ -349,6 +410,20 @@ def test_cli_export_then_read_back(tmp_path, capsys):
     assert "output folder exists" in capsys.readouterr().err
     assert main(["export", "nuscenes", "toy:num_frame=2", "--out", str(tmp_path / "x")]) == 2
     assert "did you mean 'num_frames'" in capsys.readouterr().err
+
+
+def test_a_bad_frame_during_export_is_reported_on_its_own_line(copy, tmp_path, capsys):
+    from vrkit.cli.main import main
+
+    token, file = _damage(copy, "lidar")
+    source = f"nuscenes:root={copy},version={V},cameras=[CAM_FRONT]"
+    capsys.readouterr()
+    assert main(["export", "nuscenes:image_format=png", source, "--split", "val", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "export nuscenes" in err  # the progress bar was drawn, then closed
+    (line,) = [ln for ln in err.splitlines() if "error" in ln]
+    assert line.startswith("vrkit: error: ") and f"frame {token}" in line and file in line
+    assert err.endswith(line + "\n") and not (tmp_path / "x").exists()
 
 
 def test_cli_frames_window(tmp_path):

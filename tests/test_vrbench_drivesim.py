@@ -134,7 +134,7 @@ def test_recipe_validates_and_its_targets_match_the_data(tmp_path):
     assert set(adapters.values()) == {"vrbench"} and len(adapters) == 7
     # A model trained elsewhere is evaluated without training data.
     ckpt = tmp_path / "cvt.pt"
-    ckpt.write_bytes(b"weights")
+    torch.save({"state_dict": {"w": torch.zeros(1)}}, ckpt)  # opened at plan time: it must be torch weights
     evaluate = load_recipe(RECIPE, [f"data.test.options.root={root}", f"model.checkpoint={ckpt}", "train.max_steps=0",
                                     "experiments=[{kind: source}, {kind: source_star}]"])
     assert not any(s.id == "prepare/source/train" for s in build_plan(evaluate))

@@ -17,6 +17,7 @@ from torch import nn
 from vrkit._checks import check_finite, check_floating, check_same_device, check_shape
 from vrkit.data.bev import BEVGrid
 from vrkit.data.frame import Frame
+from vrkit.data.labels import LabelDefinition
 from vrkit.errors import ConfigError, ShapeError, UnsupportedRigError
 from vrkit.rig import RigSpec
 
@@ -47,6 +48,21 @@ class DatasetAdapter(ABC):
     def example_options(cls) -> dict[str, Any]:
         """Options for a small, fast instance: used by :mod:`vrkit.testing` and ``vrkit plugins --check``."""
         return {}
+
+    @classmethod
+    def label_definition(cls, options: Mapping[str, Any]) -> LabelDefinition:
+        """How an instance built with ``options`` labels its frames: which boxes count and how a
+        box fills BEV cells (see :mod:`vrkit.data.labels`). The runner rasterises exactly this on
+        the recipe's grid, for training and scoring, and keys prepared labels by it; a class,
+        not an instance method, so planning needs no data. Default: every box, by cell centres.
+        """
+        return LabelDefinition()
+
+    @classmethod
+    def validate_options(cls, options: Mapping[str, Any]) -> None:
+        """Refuse bad option values before any stage runs (recipe loading calls it); the default
+        checks the options that pick the label definition. Overrides should call it too."""
+        cls.label_definition(options)
 
     @abstractmethod
     def splits(self) -> tuple[str, ...]:

@@ -6,10 +6,12 @@ The two reference repositories disagree (``shared/notes/formats_and_apis.md`` §
 - ``cvt``: car, truck, bus (bendy and rigid), trailer, construction, motorcycle and bicycle
   (no emergency vehicles), and only objects at least 40 % visible (visibility token >= 2).
 
-vrkit expresses both with :class:`~vrkit.data.BEVGrid` class patterns and
-``BEVGrid.rasterize(boxes, min_visibility)``. CVT itself masks the less visible objects out of
-both prediction and label; :class:`vrkit.training.BEVTask`'s ``min_visibility`` does the same at
-evaluation, while :func:`bev_labels` simply leaves them out of the label.
+Each is a :class:`~vrkit.data.LabelDefinition` (:attr:`VehicleDefinition.labels`) that rules on
+``vehicle.*`` boxes only: the adapter's ``bev`` option picks it, and the runner labels the
+recipe's grid with it (the grid's classes still name the channels). CVT itself masks the less
+visible objects out of both prediction and label; :class:`vrkit.training.BEVTask`'s
+``min_visibility`` does the same at evaluation, while :func:`bev_labels` simply leaves them out
+of the label.
 
 Both repositories put the BEV frame on the ego pose of LIDAR_TOP; the adapter's ``ego_frame``
 option says which pose it uses.
@@ -29,9 +31,10 @@ import torch
 
 from vrkit.data.bev import BEVGrid
 from vrkit.data.boxes import Boxes3D
+from vrkit.data.labels import LabelDefinition
 from vrkit.errors import ConfigError
 
-__all__ = ["VehicleDefinition", "VEHICLE_DEFINITIONS", "vehicle_definition", "bev_grid", "bev_labels"]
+__all__ = ["VehicleDefinition", "VEHICLE_DEFINITIONS", "DEFAULT_DEFINITION", "vehicle_definition", "bev_grid", "bev_labels"]
 
 
 @dataclass(frozen=True)
@@ -42,6 +45,13 @@ class VehicleDefinition:
     classes: Mapping[str, tuple[str, ...]]
     min_visibility: float
     description: str = ""
+
+    @property
+    def labels(self) -> LabelDefinition:
+        """The definition as the runner applies it: of the ``vehicle.*`` boxes, those its patterns
+        name and at least ``min_visibility`` visible; other categories are not its business."""
+        keep = tuple(dict.fromkeys(p for patterns in self.classes.values() for p in patterns))
+        return LabelDefinition(self.name, scope=("vehicle.*",), keep=keep, min_visibility=self.min_visibility)
 
 
 VEHICLE_DEFINITIONS: dict[str, VehicleDefinition] = {
@@ -64,6 +74,9 @@ VEHICLE_DEFINITIONS: dict[str, VehicleDefinition] = {
     ),
 }
 
+#: The definition a data set uses unless its ``bev`` option names another.
+DEFAULT_DEFINITION = "lss"
+
 
 def vehicle_definition(name: str | VehicleDefinition) -> VehicleDefinition:
     """The preset ``"lss"`` or ``"cvt"`` (a :class:`VehicleDefinition` passes through)."""
@@ -80,8 +93,8 @@ def bev_grid(definition: str | VehicleDefinition = "lss", x=(-50.0, 50.0), y=(-5
 
 
 def bev_labels(boxes: Boxes3D, grid: BEVGrid, definition: str | VehicleDefinition = "lss") -> torch.Tensor:
-    """``[C, X, Y]`` labels of ``boxes`` (ego frame) on ``grid`` with the definition's visibility filter.
+    """``[C, X, Y]`` labels of ``boxes`` (ego frame) on ``grid``: the vehicles the definition counts.
 
-    The grid's own class patterns decide the categories; use :func:`bev_grid` for the definition's.
+    The grid's class patterns name the channels; :func:`bev_grid` gives the definition's own.
     """
-    return grid.rasterize(boxes, min_visibility=vehicle_definition(definition).min_visibility)
+    return vehicle_definition(definition).labels.labels(grid, boxes)

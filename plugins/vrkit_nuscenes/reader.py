@@ -15,9 +15,11 @@ Convention:
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
+import struct
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -30,16 +32,17 @@ import torch
 from vrkit.data.bev import BEVGrid
 from vrkit.data.boxes import Boxes3D
 from vrkit.data.frame import Frame
+from vrkit.data.labels import LabelDefinition
 from vrkit.data.sequence import LazyFrames
 from vrkit.errors import ConfigError, DataError, UnsupportedRigError, VrkitError
 from vrkit.geometry.transforms import invert_transform, make_transform, matrix_to_quaternion, quaternion_to_matrix, transform_points
 from vrkit.interfaces import DatasetAdapter
 from vrkit.rig import CameraSpec, PinholeModel, RigSpec
 
-from vrkit_nuscenes.bev import bev_grid, bev_labels, vehicle_definition
+from vrkit_nuscenes.bev import DEFAULT_DEFINITION, bev_grid, bev_labels, vehicle_definition
 from vrkit_nuscenes.tables import Tables, load_tables, safe_path, visibility_fraction
 
-__all__ = ["NuScenesAdapter", "MINI_SPLITS", "SPLITS_FILE", "pose_matrix", "read_points"]
+__all__ = ["NuScenesAdapter", "MINI_SPLITS", "SPLITS_FILE", "image_size", "pose_matrix", "read_points"]
 
 #: The official split of v1.0-mini (8 training and 2 validation scenes).
 MINI_SPLITS: dict[str, tuple[str, ...]] = {
@@ -66,17 +69,70 @@ def pose_matrix(row: Mapping, what: str) -> np.ndarray:
     return make_transform(quaternion_to_matrix(q), t)
 
 
+#: Bytes of one lidar point in a ``.pcd.bin``: five float32 (x, y, z, intensity, ring).
+POINT_BYTES = 5 * 4
+
+
+def _lidar_size_problem(size: int, path: Path) -> str | None:
+    if size % POINT_BYTES:
+        return f"lidar file {path} holds {size} bytes, expected a multiple of {POINT_BYTES} (points of five float32: x, y, z, intensity, ring)"
+    return None
+
+
 def read_points(path: Path, what: str) -> np.ndarray:
     """LIDAR_TOP points ``[P, 3]`` (sensor frame) from a ``.pcd.bin`` of float32 (x, y, z, intensity, ring)."""
     try:
-        raw = np.fromfile(path, dtype=np.float32)
+        raw = path.read_bytes()
     except FileNotFoundError:
         raise DataError(f"{what}: lidar file missing: {path}") from None
     except OSError as err:
         raise DataError(f"{what}: cannot read lidar file {path}: {err}") from None
-    if raw.size % 5:
-        raise DataError(f"{what}: lidar file {path} holds {raw.size} floats, expected a multiple of 5 (x, y, z, intensity, ring)")
-    return raw.reshape(-1, 5)[:, :3].astype(np.float64)
+    # Checked on bytes: reading float32 would silently drop the tail of a file cut mid-number.
+    problem = _lidar_size_problem(len(raw), path)
+    if problem:
+        raise DataError(f"{what}: {problem}")
+    return np.frombuffer(raw, dtype=np.float32).reshape(-1, 5)[:, :3].astype(np.float64)
+
+
+_PNG = b"\x89PNG\r\n\x1a\n"
+#: JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic): they hold the size.
+_JPEG_SOF = frozenset((0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF))
+
+
+def image_size(path: Path) -> tuple[int, int] | None:
+    """``(width, height)`` of a PNG or JPEG from its header, without decoding the pixels.
+
+    None when the header does not say (another format, or a file cut short inside the header):
+    the caller then decodes the image to find out.
+    """
+    with open(path, "rb") as f:
+        head = f.read(24)
+        if head[:8] == _PNG and head[12:16] == b"IHDR" and len(head) == 24:
+            width, height = struct.unpack(">II", head[16:24])
+            return int(width), int(height)
+        if head[:2] != b"\xff\xd8":
+            return None
+        f.seek(2)
+        while True:
+            if f.read(1) != b"\xff":
+                return None
+            marker = f.read(1)
+            while marker == b"\xff":  # fill bytes before a marker
+                marker = f.read(1)
+            if not marker or marker[0] in (0xD9, 0xDA):  # the end, or pixels before any frame header
+                return None
+            if marker[0] == 0x01 or 0xD0 <= marker[0] <= 0xD7:  # markers without a segment
+                continue
+            length = f.read(2)
+            if len(length) < 2:
+                return None
+            if marker[0] in _JPEG_SOF:
+                segment = f.read(5)  # precision, height, width
+                if len(segment) < 5:
+                    return None
+                height, width = struct.unpack(">HH", segment[1:5])
+                return int(width), int(height)
+            f.seek(int.from_bytes(length, "big") - 2, 1)
 
 
 @dataclass
@@ -115,7 +171,8 @@ class NuScenesAdapter(DatasetAdapter):
             scene; never whatever happens to be importable, so a data set has the same splits on
             every machine.
         bev: the vehicle definition the data set's BEV labels use, ``"lss"`` or ``"cvt"``
-            (:attr:`grid_classes`, :attr:`min_visibility`; see :mod:`vrkit_nuscenes.bev`).
+            (:attr:`grid_classes`, :attr:`min_visibility`; see :mod:`vrkit_nuscenes.bev`): the
+            labels ``vrkit run`` trains and scores on (:meth:`label_definition`).
         ego_frame: which ego pose defines the frame of boxes and BEV labels: ``"lidar"`` (the
             LIDAR_TOP key frame's, as LSS and CVT) or ``"camera"`` (the first camera's).
         motion_compensation: fold the ego motion between the reference and each camera's
@@ -128,8 +185,15 @@ class NuScenesAdapter(DatasetAdapter):
             principal point follows. The official LSS loader's test-time view is
             ``image_size: [352, 198], crop: [0, 48, 352, 128]``; CVT's is
             ``image_size: [480, 270], crop: [0, 46, 480, 224]``.
-        skip_bad_frames: leave out key frames with a dangling token, a malformed row or a
-            missing image or lidar file, and print how many were skipped, instead of failing.
+        skip_bad_frames: leave out key frames with a dangling token, a malformed annotation,
+            ego pose (non-finite, or a rotation that is not a unit quaternion) or camera
+            calibration, a missing image or lidar file, an image whose header gives another size
+            than its ``sample_data`` row, or a lidar file whose size is not a whole number of
+            points, and print how many were skipped, instead of failing. These are checked when
+            the split is indexed, from the tables and file headers; a file damaged past its
+            header (a JPEG cut short inside its pixels) still fails when the frame is read.
+            Without it, each of these fails at the latest when the frame is read, in one line
+            naming the frame token and the file.
         sweeps: also serve the camera sweeps between key frames (nuScenes records cameras at
             12 Hz, key frames at 2 Hz), so ``neighbours`` are the frames just before and after
             in time. Needs ``ego_frame="camera"``. A sweep's other cameras are their sweeps
@@ -157,7 +221,7 @@ class NuScenesAdapter(DatasetAdapter):
         version: str = "v1.0-mini",
         cameras: Sequence[str] | str = ("CAM_FRONT",),
         splits: Mapping[str, Sequence[str]] | str | Path | None = None,
-        bev: str = "lss",
+        bev: str = DEFAULT_DEFINITION,
         ego_frame: str = "lidar",
         motion_compensation: bool = False,
         lidar: bool = True,
@@ -203,6 +267,11 @@ class NuScenesAdapter(DatasetAdapter):
 
     # -- the BEV definition -----------------------------------------------------------------------
 
+    @classmethod
+    def label_definition(cls, options: Mapping[str, Any]) -> LabelDefinition:
+        """The vehicle definition ``options["bev"]`` names, as the runner labels with it."""
+        return vehicle_definition(options.get("bev", DEFAULT_DEFINITION)).labels
+
     @property
     def grid_classes(self) -> dict[str, tuple[str, ...]]:
         """``BEVGrid.classes`` of the chosen vehicle definition."""
@@ -217,7 +286,8 @@ class NuScenesAdapter(DatasetAdapter):
         """``[C, X, Y]`` labels of ``frame`` with the chosen vehicle definition.
 
         ``grid`` defaults to the LSS/CVT grid (100 m x 100 m, 0.5 m cells) with the definition's
-        classes; a given grid keeps its own extent and classes, and the definition's visibility filter applies.
+        classes; a given grid keeps its own extent and classes, and the definition decides which
+        vehicles count (as in ``vrkit run``).
         """
         return bev_labels(frame.boxes, grid or bev_grid(self.definition), self.definition)
 
@@ -330,7 +400,7 @@ class NuScenesAdapter(DatasetAdapter):
             if bad:
                 self.skipped += bad
                 print(f"nuscenes: skipped {len(bad)} of {len(records) + len(bad)} frame(s) of split {split!r} with bad data; "
-                      f"first: {bad[0][1]}", file=sys.stderr)
+                      f"first: frame {bad[0][0]}: {bad[0][1]}", file=sys.stderr)
             self._records[split] = records
         return self._records[split]
 
@@ -348,12 +418,18 @@ class NuScenesAdapter(DatasetAdapter):
                             "use ego_frame='camera' for a camera-only data set")
         for sd in cams + ([lidar] if lidar is not None else []):
             what = f"sample_data {sd['token']}"
-            t.get("ego_pose", sd["ego_pose_token"], what)
-            t.get("calibrated_sensor", sd["calibrated_sensor_token"], what)
+            pose = t.get("ego_pose", sd["ego_pose_token"], what)
+            cs = t.get("calibrated_sensor", sd["calibrated_sensor_token"], what)
             path = safe_path(self.root, sd["filename"], what=f"{t.file('sample_data')}: {what}")
-            needed = sd is not lidar or self.lidar
-            if self.skip_bad_frames and needed and not path.is_file():
-                raise DataError(f"{what}: file missing: {path}")
+            if self.skip_bad_frames:
+                pose_matrix(pose, f"{t.file('ego_pose')}: {sd['ego_pose_token']}")
+                if sd is lidar:
+                    pose_matrix(cs, f"{t.file('calibrated_sensor')}: {cs['token']}")
+                    if self.lidar:
+                        self._check_lidar_file(sd, path)
+                else:
+                    self._camera(sd)  # intrinsics, extrinsics, width and height
+                    self._check_image_file(sd, path)
         for ann in self._annotations.get(token, ()):
             what = f"sample_annotation {ann['token']}"
             instance = t.get("instance", ann["instance_token"], what)
@@ -363,6 +439,33 @@ class NuScenesAdapter(DatasetAdapter):
             if self.skip_bad_frames:
                 self._box_row(ann)  # malformed numbers fail here rather than at read time
         return _Record(sample, scene, tuple(cams), lidar)
+
+    @staticmethod
+    def _check_lidar_file(sd: dict, path: Path) -> None:
+        try:
+            size = path.stat().st_size
+        except OSError:
+            raise DataError(f"sample_data {sd['token']}: lidar file missing: {path}") from None
+        problem = _lidar_size_problem(size, path)
+        if problem:
+            raise DataError(f"sample_data {sd['token']}: {problem}")
+
+    @staticmethod
+    def _check_image_file(sd: dict, path: Path) -> None:
+        """The image exists and is as large as its row says; from the header alone where it tells."""
+        try:
+            size = image_size(path)
+        except OSError:
+            raise DataError(f"sample_data {sd['token']}: image file missing: {path}") from None
+        if size is None:
+            import cv2
+
+            bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise DataError(f"sample_data {sd['token']}: image file unreadable: {path}")
+            size = (bgr.shape[1], bgr.shape[0])
+        if size != (sd["width"], sd["height"]):
+            raise DataError(f"sample_data {sd['token']}: image {path} is {size[0]}x{size[1]}, the table says {sd['width']}x{sd['height']}")
 
     def _with_sweeps(self, scene: dict, keyframes: list[_Record]) -> list[_Record]:
         """The scene's key frames with the first camera's sweeps between them, in time order."""
@@ -419,7 +522,8 @@ class NuScenesAdapter(DatasetAdapter):
             for split in self.splits():
                 records = self._records_of(split)
                 if records:
-                    self._source = self._rig(records[0], *self._poses(records[0]))
+                    with _naming(records[0]):
+                        self._source = self._rig(records[0], *self._poses(records[0]))
                     break
             else:
                 raise DataError(f"{self.tables.file('sample')}: no key frames in any split")
@@ -524,7 +628,15 @@ class NuScenesAdapter(DatasetAdapter):
         return world.transform(invert_transform(world_T_ref))
 
     def read(self, rec: _Record, size: tuple[int, int] | None, crop: tuple[int, int, int, int] | None = None) -> Frame:
-        """One key frame, its images resized to ``size`` and then cropped to ``crop`` (left, top, width, height)."""
+        """One key frame, its images resized to ``size`` and then cropped to ``crop`` (left, top, width, height).
+
+        Raises:
+            DataError: one line naming the frame token and the bad file, row or table.
+        """
+        with _naming(rec):
+            return self._read(rec, size, crop)
+
+    def _read(self, rec: _Record, size: tuple[int, int] | None, crop: tuple[int, int, int, int] | None) -> Frame:
         import cv2
 
         t = self.tables
@@ -603,6 +715,15 @@ class _Frames(LazyFrames):
 def _read_record(data: NuScenesAdapter, records: list[_Record], size: tuple[int, int] | None,
                  crop: tuple[int, int, int, int] | None, index: int) -> Frame:
     return data.read(records[index], size, crop)
+
+
+@contextlib.contextmanager
+def _naming(rec: _Record):
+    """Prefix a DataError with the frame it concerns: a row or file alone does not say which frame broke."""
+    try:
+        yield
+    except DataError as err:
+        raise DataError(f"frame {rec.token}: {err}") from None
 
 
 def _slerp(R0: np.ndarray, R1: np.ndarray, alpha: float) -> np.ndarray:

@@ -35,12 +35,13 @@ import torch
 
 from vrkit.data.boxes import Boxes3D
 from vrkit.data.frame import Frame
+from vrkit.data.labels import LabelDefinition
 from vrkit.errors import ConfigError, DataError, UnsupportedRigError
 from vrkit.interfaces import DatasetAdapter
 from vrkit.rig import RigSpec, format_deltas, rectification_maps, rectify
 from vrkit_vrbench import carla as _carla
 from vrkit_vrbench import drivesim as _ds
-from vrkit_vrbench.common import MISSING_LABELS, FrameEntry, FrameList, image_size, neighbour_map, read_image, released_bev
+from vrkit_vrbench.common import RELEASED, MISSING_LABELS, FrameEntry, FrameList, image_size, neighbour_map, read_image, released_bev
 
 __all__ = ["VRBenchAdapter", "released_bev", "LAYOUTS"]
 
@@ -49,6 +50,8 @@ LAYOUTS = ("auto", "carla", "drivesim")
 _DEFAULT_TOWNS = {"train": "town03", "test": "town05"}
 _DEFAULT_CATEGORIES = {"automobile": "vehicle.car"}
 _TOLERANCE = 1e-6  # radians / metres: how closely a recipe's deltas must match the data's
+#: ``bev:`` -> the labels the runner trains and scores on (docs/vrbench.md, "Labels").
+LABEL_DEFINITIONS = {"vrkit": LabelDefinition("vrkit"), "released": RELEASED}
 
 
 class VRBenchAdapter(DatasetAdapter):
@@ -79,6 +82,9 @@ class VRBenchAdapter(DatasetAdapter):
         categories: DRIVE Sim: label name -> vrkit category (release: ``{automobile: vehicle.car}``).
         orientation: DRIVE Sim: ``released`` (cuboid orientation x, y, z = yaw, pitch, roll, as the
             release's loader reads them) or ``axes`` (roll, pitch, yaw about x, y, z).
+        bev: the BEV labels ``vrkit run`` trains and scores on: ``vrkit`` (cells whose centre a
+            box covers, as every vrkit data set) or ``released`` (the released loaders' masks:
+            rounded box vertices filled, see :func:`released_bev`).
     """
 
     renders_any_rig = False
@@ -101,6 +107,7 @@ class VRBenchAdapter(DatasetAdapter):
         max_occlusion: float = 0.5,
         categories: Mapping[str, str] | None = None,
         orientation: str = "released",
+        bev: str = "vrkit",
     ):
         if root is None or not str(root):
             raise ConfigError("expected the path of the downloaded benchmark", key="root")
@@ -116,6 +123,7 @@ class VRBenchAdapter(DatasetAdapter):
             raise ConfigError(f"unknown value {missing_labels!r}; expected one of {', '.join(MISSING_LABELS)}", key="missing_labels")
         if images not in ("auto", "rectified", "raw"):
             raise ConfigError(f"unknown value {images!r}; expected auto, rectified or raw", key="images")
+        self.labels = self.label_definition({"bev": bev})
         if orientation not in _ds.ORIENTATIONS:
             raise ConfigError(f"unknown value {orientation!r}; expected one of {', '.join(_ds.ORIENTATIONS)}", key="orientation")
         unknown = [c for c in cameras if c not in _carla.CARLA_CAMERAS]
@@ -145,6 +153,13 @@ class VRBenchAdapter(DatasetAdapter):
         self._listing: dict[tuple[str, str], tuple[FrameEntry, ...]] = {}
         self._maps: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
         self._episode_cache: dict[tuple[str, str], list] = {}
+
+    @classmethod
+    def label_definition(cls, options: Mapping[str, Any]) -> LabelDefinition:
+        bev = options.get("bev", "vrkit")
+        if bev not in LABEL_DEFINITIONS:
+            raise ConfigError(f"unknown value {bev!r}; expected one of {', '.join(LABEL_DEFINITIONS)}", key="bev")
+        return LABEL_DEFINITIONS[bev]
 
     @classmethod
     def example_options(cls) -> dict[str, Any]:
@@ -226,7 +241,8 @@ class VRBenchAdapter(DatasetAdapter):
         return FrameList(self._listing[key], self._read_carla if self.layout == "carla" else self._read_drivesim)
 
     def bev_labels(self, frame: Frame, grid) -> torch.Tensor:
-        """The released loaders' BEV label of a frame on ``grid`` (see :func:`released_bev`)."""
+        """The released loaders' BEV label of a frame on ``grid`` (see :func:`released_bev`),
+        whatever ``bev`` says: for comparisons (``bev`` picks what the runner uses)."""
         return released_bev(frame.boxes, grid)
 
     # -- scanning -------------------------------------------------------------------------------

@@ -14,10 +14,15 @@ import torch
 from vrkit.data.bev import BEVGrid
 from vrkit.data.boxes import Boxes3D
 from vrkit.data.frame import Frame
+from vrkit.data.labels import LabelDefinition
 from vrkit.data.sequence import LazyFrames
 from vrkit.errors import DataError
 
-__all__ = ["FrameEntry", "FrameList", "read_image", "image_size", "released_bev", "neighbour_map", "MISSING_LABELS"]
+__all__ = ["FrameEntry", "FrameList", "read_image", "image_size", "released_bev", "neighbour_map", "MISSING_LABELS",
+           "RELEASED"]
+
+#: The released loaders' labels as a label definition: every kept box, rounded vertices filled.
+RELEASED = LabelDefinition("released", fill="vertices")
 
 #: What to do with a frame whose labels are absent: refuse, leave it out, or treat it as empty.
 MISSING_LABELS = ("error", "skip", "empty")
@@ -99,9 +104,10 @@ def released_bev(boxes: Boxes3D, grid: BEVGrid) -> torch.Tensor:
     map each to the cell index ``round((p - min) / resolution)`` and fill the polygon with
     ``cv2.fillPoly``, boundary included. A vertex on a cell edge thus lands on a cell centre, so a
     released label is about half a cell larger towards +x and +y than the box; vrkit's own
-    :meth:`BEVGrid.rasterize` (used for training and evaluation) marks the cells whose centre
+    :meth:`BEVGrid.rasterize` (what training and evaluation use by default) marks the cells whose centre
     is inside the footprint instead. This function reproduces the released labels, to compare
-    with published numbers.
+    with published numbers; the adapter's ``bev: released`` trains and scores on them
+    (:data:`RELEASED`, ``fill="vertices"`` of :class:`~vrkit.data.LabelDefinition`).
 
     Returns:
         ``[C, X, Y]`` float32 in {0, 1}, channels as ``grid.classes``.
@@ -112,18 +118,4 @@ def released_bev(boxes: Boxes3D, grid: BEVGrid) -> torch.Tensor:
         >>> int(released_bev(box, grid).sum()), int(grid.rasterize(box).sum())
         (45, 32)
     """
-    _, nx, ny = grid.shape
-    out = np.zeros(grid.shape, dtype=np.float32)
-    if len(boxes):
-        bottoms = boxes.corners()[:, :4, :2].numpy()
-        lo = np.array([grid.x[0], grid.y[0]])
-        for k in range(len(boxes)):
-            c = grid.class_of(boxes.category[k])
-            if c is None:
-                continue
-            pts = np.round((bottoms[k] - lo) / grid.resolution).astype(np.int32)
-            # fillPoly takes (column, row) = (j, i): the label is indexed [x_index, y_index].
-            channel = np.ascontiguousarray(out[c])
-            cv2.fillPoly(channel, [pts[:, ::-1].copy()], 1.0)
-            out[c] = channel
-    return torch.from_numpy(out)
+    return RELEASED.labels(grid, boxes)

@@ -12,6 +12,11 @@
 # viewpoint. The shipped rgb_jpeg_rectified images are used, or the raw f-theta ones are
 # rectified to 50 degrees on the fly (data.test.options.images: raw). Layout: docs/vrbench.md.
 #
+# Labels: the training data is labelled with CVT's vehicle definition (bev: cvt: no emergency
+# vehicles, only boxes at least 40% visible), DRIVE Sim with vrkit's cell-centre rule;
+# --set data.test.options.bev=released scores on the release's own label masks instead (rounded
+# box vertices filled, about half a cell larger towards +x and +y; docs/vrbench.md, "Labels").
+#
 # A model trained elsewhere (a vrkit model.pt, a Lightning .ckpt of BEVTask, a state dict) is
 # evaluated as it is, without any training data:
 #   vrkit run recipes/paper/drivesim_table1.yaml --set data.test.options.root=/data/DRIVESim_datasets \
@@ -34,7 +39,7 @@ data:
     root: null                   # required: --set data.options.root=PATH
     version: v1.0-trainval
     cameras: [CAM_FRONT]
-    bev: cvt                     # CVT's vehicle definition
+    bev: cvt                     # CVT's vehicle definition: what the source model trains on
     lidar: false
   train_split: train
   test_split: val
@@ -65,8 +70,8 @@ grid:                            # the released labels' grid: 100 m x 100 m at 0
   classes: {vehicle: ["vehicle.*"]}
 
 model:
-  name: cvt                      # Table 1 reports CVT
-  options: {}
+  name: cvt                      # Table 1 reports CVT: the published network, with its training preset
+  options: {variant: reference}  # (+ pretrained: PATH for its ImageNet EfficientNet-B4 trunk)
 
 synthesizers:
   homography: {name: homography, options: {}}

@@ -47,6 +47,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--out", metavar="DIR", help="output folder (overrides outputs.dir)")
     parser.add_argument("--json", action="store_true", help="with --plan: print the plan as one JSON object")
     parser.add_argument("--schema", action="store_true", help="print the recipe reference (every field) and exit")
+    parser.add_argument("--jobs", type=int, metavar="N", help="processes that render frames (default: $VRKIT_JOBS, else one per CPU)")
     return parser
 
 
@@ -56,6 +57,9 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if not args.recipe:
         print("vrkit run: error: a RECIPE file is required (or --schema for the reference)", file=sys.stderr)
+        return 2
+    if args.jobs is not None and args.jobs < 1:
+        print(f"vrkit run: error: --jobs must be at least 1, got {args.jobs}", file=sys.stderr)
         return 2
     overrides = list(args.overrides)
     if args.out:
@@ -84,5 +88,6 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    result = runner.execute(plan, recipe, Path(recipe.outputs.dir))
+    extra = {} if args.jobs is None else {"jobs": args.jobs}  # an executor hook need not know --jobs unless it is used
+    result = runner.execute(plan, recipe, Path(recipe.outputs.dir), **extra)
     return int(result or 0)

@@ -6,8 +6,8 @@ Stage kinds and what each one's key covers (besides the keys of the stages it de
 kind       one per                                              inputs hashed into the key
 ========== ==================================================== ===============================
 prepare    split and rig: the source train and test sets, each  adapter (name, options, versions),
-           target's test set, each target's train set when an   split name, the rig's cameras, grid
-           oracle trains on it (test and oracle sets from
+           target's test set, each target's train set when an   split name, the rig's cameras, grid,
+           oracle trains on it (test and oracle sets from       the adapter's label definition
            ``data.test`` when set, plus the training data's
            own test split for the domain gap)
 fit        synthesizer whose class sets ``requires_fit``, seed  synthesizer, seed, trainer
@@ -21,7 +21,9 @@ report     the whole run                                        outputs, experim
 ========== ==================================================== ===============================
 
 Prepared data does not depend on the recipe's seeds: the adapter's options fix the frames (give
-it its own seed option). It does depend on the ``grid``, which its BEV labels are rasterised on.
+it its own seed option). It does depend on the ``grid``, which its BEV labels are rasterised on,
+and on the adapter's label definition (``DatasetAdapter.label_definition``), which says what
+they label: hashed by value, so two definitions never share prepared labels.
 Stage ids are readable paths (``train/oracle/pitch+4``); ``--only`` matches them with shell
 patterns. With several ``seeds`` every seeded stage id ends in ``/seed<N>``
 (``train/oracle/pitch+4/seed1``); a seed's keys are the same whichever other seeds run beside
@@ -199,6 +201,26 @@ def _code_version() -> str:
         return "unknown"
 
 
+def _label_definition(recipe: Recipe, domain: str) -> Any:
+    """The label definition of the adapter serving ``domain``, from its class and options."""
+    from vrkit.data.labels import LabelDefinition
+
+    ref = recipe.data.adapter_for(domain)
+    how = getattr(ref.cls, "label_definition", None)
+    if how is None:  # not a DatasetAdapter subclass: it labels as the base class does
+        return LabelDefinition()
+    where = "data.test.options" if domain == "eval" and recipe.data.cross_domain else "data.options"
+    try:
+        labels = how(dict(ref.options))
+    except ConfigError as err:  # name the recipe key, not just the adapter's option
+        raise ConfigError(err.message, file=str(recipe.path) if recipe.path else None,
+                          key=f"{where}.{err.key}" if err.key else where) from None
+    if not isinstance(labels, LabelDefinition):
+        raise ConfigError(f"adapter {ref.name!r}: label_definition() returned a {type(labels).__name__}; "
+                          "expected a vrkit.data.LabelDefinition", key=where)
+    return labels
+
+
 def _cameras(rig: Any) -> list:
     """A rig by value, without its name: renaming a target must not redo its data."""
     return [c.to_dict() for c in rig.cameras]
@@ -251,7 +273,8 @@ class _Builder:
             f"prepare/{label}/{role}{suffix}",
             "prepare",
             (),
-            {"adapter": adapter, "split": split, "cameras": _cameras(rig), "grid": r.grid},
+            {"adapter": adapter, "split": split, "cameras": _cameras(rig), "grid": r.grid,
+             "labels": _label_definition(r, domain)},
             {"rig": label, "role": role, "split": split, "domain": domain},
         )
 

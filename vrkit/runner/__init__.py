@@ -86,6 +86,7 @@ def execute(
     quiet: bool = False,
     stream: Any = None,
     force: Sequence[str] = (),
+    jobs: int | None = None,
 ) -> RunSummary:
     """Run the stages of ``plan`` for ``recipe``, writing into ``out_dir``.
 
@@ -96,6 +97,8 @@ def execute(
         quiet: no progress lines (Lightning's bar follows ``trainer.enable_progress_bar``).
         stream: where progress goes (default stderr).
         force: ids of stages to redo even when finished.
+        jobs: processes that render the prepare stages' frames, scene by scene, before the stages
+            run (default :func:`default_jobs`: ``$VRKIT_JOBS``, else one per CPU); 1 renders here.
 
     Returns:
         a :class:`RunSummary` (``int()`` is the exit status, 0).
@@ -148,6 +151,7 @@ def execute(
     ran: list[str] = []
     adapters: dict[str, Any] = {}  # one instance of each data set for the whole run
     t0 = time.perf_counter()
+    _render_ahead(recipe, todo, adapters, progress, default_jobs() if jobs is None else jobs)
     for stage in todo:
         progress.start(stage.id, stage.kind)
         start = time.perf_counter()
@@ -171,6 +175,37 @@ def execute(
     if not quiet:
         progress._print(f"finished {len(ran)} stage(s), reused {len(reused)}, in {format_seconds(total)}; outputs in {out}")
     return RunSummary(ran=ran, reused=reused, seconds=total)
+
+
+JOBS_ENV = "VRKIT_JOBS"
+
+
+def default_jobs() -> int:
+    """Processes a run may render in: ``$VRKIT_JOBS``, else the CPUs this process may use."""
+    text = os.environ.get(JOBS_ENV, "").strip()
+    if text:
+        try:
+            return max(1, int(text))
+        except ValueError:
+            raise ConfigError(f"{JOBS_ENV}={text!r}: expected a whole number of processes") from None
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _render_ahead(recipe: Recipe, todo: Sequence[Stage], adapters: dict[str, Any], progress: Progress, jobs: int) -> None:
+    """Render what the prepare stages will read before they run: scene by scene, in ``jobs`` processes."""
+    from vrkit.runner.stages import render_ahead_of
+
+    prepares = [s for s in todo if s.kind == "prepare"]
+    if not prepares:
+        return
+    start = time.perf_counter()
+    frames, scenes = render_ahead_of(recipe, prepares, adapters, jobs)
+    if frames:
+        progress._print(f"rendered {frames} frame(s) of {scenes} scene(s) for {len(prepares)} prepare stage(s) "
+                        f"in {format_seconds(time.perf_counter() - start)} ({min(jobs, scenes)} process(es))")
 
 
 def _compute(recipe: Recipe, stage: Stage, folders: dict[str, Path], progress: Progress, adapters: dict[str, Any],

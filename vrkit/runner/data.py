@@ -6,13 +6,14 @@ A *prepared* file (``frames.pt``, loadable with ``torch.load(weights_only=True)`
     valid        [F, N, 1, H, W]  bool, or None (all pixels have content)
     intrinsics   [F, N, 3, 3]     float64, of the stored images
     extrinsics   [F, N, 4, 4]     float64, sensor_to_ego
-    bev          [F, C, X, Y]     uint8 labels rasterised on the recipe grid
+    bev          [F, C, X, Y]     uint8 labels of the data's label definition on the recipe grid
     visibility   [F, C, X, Y]     float16, largest visibility of the boxes covering a cell
     ego_pose     [F, 4, 4]        float64 world_T_ego
     rig_index    [F]              int64 index into ``rigs`` (rig dicts as JSON strings)
     boxes        F dicts of tensors (ego frame) and category names
     source_index [F]              int64: the frame of the source split each frame came from
     tokens, scenes, timestamps    per frame
+    labels                        the label definition as JSON (see :func:`prepared_labels`)
 
 :class:`PreparedFrames` turns it back into :class:`~vrkit.data.Frame` objects (for synthesizers
 and augmented training); :class:`PreparedSamples` serves training/evaluation samples straight
@@ -32,13 +33,14 @@ from torch.utils.data import Dataset
 from vrkit.data.bev import BEVGrid
 from vrkit.data.boxes import Boxes3D
 from vrkit.data.frame import Frame
+from vrkit.data.labels import LabelDefinition
 from vrkit.errors import DataError
 from vrkit.rig import RigSpec
 from vrkit.training.augment import MIRROR_CAMERA, MIRROR_EGO, flip_matrix, resize_crop_matrix
-from vrkit.training.datamodule import frame_calibration, labels_and_visibility
+from vrkit.training.datamodule import frame_calibration
 
-__all__ = ["FRAMES_FILE", "pack_frames", "save_prepared", "load_prepared", "PreparedFrames", "PreparedSamples",
-           "rig_calibration", "mirror_sample"]
+__all__ = ["FRAMES_FILE", "pack_frames", "save_prepared", "load_prepared", "prepared_labels", "PreparedFrames",
+           "PreparedSamples", "rig_calibration", "mirror_sample"]
 
 FRAMES_FILE = "frames.pt"
 
@@ -62,16 +64,19 @@ def pack_frames(
     frames: Iterable[Frame],
     grid: BEVGrid,
     *,
+    labels: LabelDefinition | None = None,
     source_index: Sequence[int] | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
-    """Materialise ``frames`` into the prepared-file dict (labels rasterised on ``grid``).
+    """Materialise ``frames`` into the prepared-file dict: labels of the definition ``labels``
+    (default every box by cell centres) on ``grid``.
 
     Raises:
         DataError: there are no frames, or frames differ in camera count or image size.
     """
     cols: dict[str, list] = {k: [] for k in ("images", "valid", "intrinsics", "extrinsics", "bev", "visibility",
                                              "ego_pose", "rig_index", "boxes", "tokens", "scenes", "timestamps")}
+    labels = labels or LabelDefinition()
     rigs: list[str] = []
     any_valid = False
     shape = None
@@ -90,7 +95,7 @@ def pack_frames(
         any_valid |= frame.valid is not None
         cols["intrinsics"].append(torch.from_numpy(K))
         cols["extrinsics"].append(torch.from_numpy(E))
-        bev, visibility = labels_and_visibility(grid, frame.boxes)
+        bev, visibility = labels.labels_and_visibility(grid, frame.boxes)
         cols["bev"].append(bev.to(torch.uint8))
         cols["visibility"].append(visibility.to(torch.float16))
         cols["ego_pose"].append(torch.from_numpy(np.asarray(frame.ego_pose, dtype=np.float64)))
@@ -123,6 +128,7 @@ def pack_frames(
         "timestamps": cols["timestamps"],
         "source_index": torch.as_tensor(list(source_index) if source_index is not None else range(n), dtype=torch.long),
         "grid": json.dumps(grid.to_dict(), sort_keys=True),
+        "labels": json.dumps(labels.to_dict(), sort_keys=True),
     }
 
 
@@ -140,6 +146,12 @@ def load_prepared(folder: Path) -> dict[str, Any]:
         raise DataError(f"{path}: prepared frames are missing; run the stage that makes them") from None
     except Exception as err:  # a truncated or foreign file: one line, not a pickle traceback
         raise DataError(f"{path}: cannot read prepared frames ({type(err).__name__}: {err})") from None
+
+
+def prepared_labels(data: dict[str, Any]) -> LabelDefinition:
+    """The label definition a prepared file's labels were made with: what re-rasterising its
+    frames (augmented or resized samples) must use too."""
+    return LabelDefinition.from_dict(json.loads(data["labels"])) if "labels" in data else LabelDefinition()
 
 
 class PreparedFrames(Sequence[Frame]):

@@ -1,7 +1,8 @@
 """What each stage kind does. Every function writes into ``ctx.out`` (a temporary folder) and
 returns a small JSON-able summary that goes into the stage's ``done.json``.
 
-- prepare: adapter frames of one split and rig -> ``frames.pt`` (see :mod:`vrkit.runner.data`).
+- prepare: adapter frames of one split and rig, labelled by the adapter's label definition ->
+  ``frames.pt`` (see :mod:`vrkit.runner.data`).
 - fit: a synthesizer with ``requires_fit`` trained on the source training frames -> ``synthesizer.pt``.
 - transform: a fraction of the source training frames re-rendered to the target rig(s) ->
   ``frames.pt`` of the transformed frames only (``source_index`` says which source frames they
@@ -32,6 +33,7 @@ from vrkit.runner.data import (
     PreparedSamples,
     load_prepared,
     pack_frames,
+    prepared_labels,
     rig_calibration,
     save_prepared,
 )
@@ -141,9 +143,39 @@ def run_prepare(ctx: StageContext) -> dict[str, Any]:
     total = len(frames)
     if total == 0:
         raise DataError(f"split {split!r} of {where} {r.data.adapter_for(domain).name!r} has no frames")
-    data = pack_frames((frames[i] for i in range(total)), r.grid, progress=lambda k: ctx.progress(k, total))
+    data = pack_frames((frames[i] for i in range(total)), r.grid, labels=ctx.stage.inputs["labels"],
+                       progress=lambda k: ctx.progress(k, total))
     save_prepared(data, ctx.out)
     return {"frames": total, "image_size": list(data["images"].shape[-1:-3:-1]), "positive_cells": float(data["bev"].float().mean())}
+
+
+def render_ahead_of(recipe: Recipe, stages, adapters: dict[str, Any], workers: int = 1,
+                    progress: Callable[[int, int], None] | None = None) -> tuple[int, int]:
+    """Render, scene by scene and in ``workers`` processes, the frames the prepare ``stages`` will read.
+
+    The prepare stages then read them from the render cache (:func:`vrkit.render.frames.render_ahead`).
+    A stage whose data cannot be served (no such split, a rig the adapter cannot render) is left
+    out here: it fails in its turn, with its own message. Returns ``(frames, scenes)``.
+    """
+    from vrkit.errors import VrkitError
+    from vrkit.render.frames import RenderedFrames, render_ahead
+
+    sets = []
+    for stage in stages:
+        if stage.kind != "prepare":
+            continue
+        info = stage.info
+        ctx = StageContext(recipe, stage, {}, Path(), adapters=adapters)
+        try:
+            adapter = ctx.adapter(info.get("domain", "train"))
+            if info["split"] not in adapter.splits():
+                continue
+            frames = adapter.frames(info["split"], served_rig(adapter, recipe, info["rig"]))
+        except VrkitError:
+            continue
+        if isinstance(frames, RenderedFrames):
+            sets.append(frames)
+    return render_ahead(sets, workers, progress)
 
 
 # -- fit ---------------------------------------------------------------------------------------
@@ -220,7 +252,8 @@ def run_transform(ctx: StageContext) -> dict[str, Any]:
             yield out
             ctx.progress(k + 1, total)
 
-    out = pack_frames(frames(), r.grid, source_index=chosen.tolist())
+    # Synthesized frames keep the source boxes, so the source data's definition labels them.
+    out = pack_frames(frames(), r.grid, labels=prepared_labels(data), source_index=chosen.tolist())
     out["target_index"] = torch.as_tensor(which, dtype=torch.long)
     out["target_labels"] = labels
     save_prepared(out, ctx.out)
@@ -328,7 +361,8 @@ def _datasets(ctx: StageContext, spec, sets: list[tuple[dict, list[int] | None]]
             if extrinsic_bounds is not None:
                 deg = {k: [math.degrees(v) for v in extrinsic_bounds.get(k, (0.0, 0.0))] for k in ("yaw", "pitch", "roll")}
                 ext = ExtrinsicAugmentation(yaw_deg=tuple(deg["yaw"]), pitch_deg=tuple(deg["pitch"]), roll_deg=tuple(deg["roll"]))
-            parts.append(BEVFrameDataset(PreparedFrames(data, idx), ctx.recipe.grid, size, aug, ext, seed=ctx.seed))
+            parts.append(BEVFrameDataset(PreparedFrames(data, idx), ctx.recipe.grid, size, aug, ext, seed=ctx.seed,
+                                         labels=prepared_labels(data)))
     if not parts:
         raise DataError(f"stage {ctx.stage.id}: no training frames")
     return parts[0] if len(parts) == 1 else ConcatDataset(parts)
@@ -338,24 +372,34 @@ def build_model(recipe: Recipe):
     return recipe.model.create(grid=recipe.grid)
 
 
-def run_train(ctx: StageContext) -> dict[str, Any]:
-    import lightning as L
+@dataclass
+class TrainingSetup:
+    """What a train stage hands Lightning: the model, its task, the loader and the Trainer options."""
 
+    model: Any
+    task: Any
+    loader: DataLoader
+    dataset: Dataset
+    spec: Any
+    mode: str
+    trainer_options: dict[str, Any]
+
+
+def training_setup(ctx: StageContext, model=None) -> TrainingSetup:
+    """The training of a train stage, ready to fit (``benchmarks/bench_training_step.py`` profiles it).
+
+    ``model`` (default: built from the recipe, with its checkpoint loaded) is what gets trained."""
     from vrkit.training import BEVTask
 
     r, inputs = ctx.recipe, ctx.stage.inputs
     spec, _ = _train_spec(ctx)
     mode = inputs.get("mode", "source")
-    L.seed_everything(ctx.seed, workers=True, verbose=False)
-    model = build_model(r)
-    if r.checkpoint is not None:
-        from vrkit.training import load_weights
+    if model is None:
+        model = build_model(r)
+        if r.checkpoint is not None:
+            from vrkit.training import load_weights
 
-        load_weights(model, r.checkpoint.path, expected=r.model.name)
-    if spec.max_steps == 0:  # the checkpoint evaluated as it is
-        _save_model(ctx, model)
-        return {"steps": 0, "frames": 0, "seconds": 0.0, "samples_per_s": None, "final_loss": None, "mode": mode,
-                "checkpoint": str(r.checkpoint.path) if r.checkpoint else None}
+            load_weights(model, r.checkpoint.path, expected=r.model.name)
     prepared = [p for d, p in ctx.deps.items() if d.startswith("prepare/")]
     transformed = [p for d, p in ctx.deps.items() if d.startswith("transform/")]
     base = ctx.prepared(prepared[0])
@@ -383,16 +427,36 @@ def run_train(ctx: StageContext) -> dict[str, Any]:
     options["max_steps"] = spec.max_steps
     if spec.gradient_clip_val is not None:
         options["gradient_clip_val"] = spec.gradient_clip_val
-    trainer = L.Trainer(**options)
+    return TrainingSetup(model, task, loader, dataset, spec, mode, options)
+
+
+def run_train(ctx: StageContext) -> dict[str, Any]:
+    import lightning as L
+
+    r = ctx.recipe
+    L.seed_everything(ctx.seed, workers=True, verbose=False)
+    spec, _ = _train_spec(ctx)
+    mode = ctx.stage.inputs.get("mode", "source")
+    if spec.max_steps == 0:  # the checkpoint evaluated as it is
+        model = build_model(r)
+        if r.checkpoint is not None:
+            from vrkit.training import load_weights
+
+            load_weights(model, r.checkpoint.path, expected=r.model.name)
+        _save_model(ctx, model)
+        return {"steps": 0, "frames": 0, "seconds": 0.0, "samples_per_s": None, "final_loss": None, "mode": mode,
+                "checkpoint": str(r.checkpoint.path) if r.checkpoint else None}
+    setup = training_setup(ctx)
+    trainer = L.Trainer(**setup.trainer_options)
     start = time.perf_counter()
-    trainer.fit(task, train_dataloaders=loader)
+    trainer.fit(setup.task, train_dataloaders=setup.loader)
     seconds = time.perf_counter() - start
     if trainer.global_step < spec.max_steps and trainer.interrupted:
         raise KeyboardInterrupt
-    _save_model(ctx, model)
+    _save_model(ctx, setup.model)
     _remove(ctx.out / "lightning")
     loss = trainer.callback_metrics.get("train/loss")
-    return {"steps": int(trainer.global_step), "frames": len(dataset), "seconds": round(seconds, 2),
+    return {"steps": int(trainer.global_step), "frames": len(setup.dataset), "seconds": round(seconds, 2),
             "samples_per_s": round(trainer.global_step * spec.batch_size / max(seconds, 1e-9), 2),
             "final_loss": None if loss is None else float(loss), "mode": mode}
 
@@ -455,7 +519,7 @@ def run_evaluate(ctx: StageContext) -> dict[str, Any]:
     else:
         from vrkit.training import BEVFrameDataset
 
-        dataset = BEVFrameDataset(PreparedFrames(data), r.grid, size, calibration_rig=calib_rig)
+        dataset = BEVFrameDataset(PreparedFrames(data), r.grid, size, calibration_rig=calib_rig, labels=prepared_labels(data))
     names = r.grid.class_names
     # Cells of objects below the visibility filter are neither hits nor misses (IGNORE_INDEX).
     metrics = [BinaryJaccardIndex(ignore_index=IGNORE_INDEX).to(device) for _ in range(len(names))]

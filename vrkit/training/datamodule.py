@@ -25,6 +25,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset
 from vrkit.data.bev import BEVGrid
 from vrkit.data.boxes import Boxes3D
 from vrkit.data.frame import Frame
+from vrkit.data.labels import LabelDefinition
 from vrkit.errors import ConfigError, DataError, RigError
 from vrkit.interfaces import DatasetAdapter
 from vrkit.training.augment import (
@@ -40,6 +41,8 @@ from vrkit.training.augment import (
 
 __all__ = ["BEVFrameDataset", "BEVDataModule", "visibility_map", "labels_and_visibility", "frame_calibration"]
 
+_EVERY_BOX = LabelDefinition()
+
 
 def labels_and_visibility(grid: BEVGrid, boxes: Boxes3D) -> tuple[torch.Tensor, torch.Tensor]:
     """``(grid.rasterize(boxes), visibility_map(grid, boxes))`` in one rasterisation.
@@ -47,9 +50,7 @@ def labels_and_visibility(grid: BEVGrid, boxes: Boxes3D) -> tuple[torch.Tensor, 
     A cell's largest ``1 + visibility`` is 0 off every box and ``1 + v`` on boxes whose most
     visible one has visibility ``v``, so both maps come from one pass.
     """
-    both = grid.rasterize(boxes, values=boxes.visibility.float() + 1.0)
-    labels = (both > 0).to(torch.float32)
-    return labels, (both - 1.0).clamp_min(0.0)
+    return _EVERY_BOX.labels_and_visibility(grid, boxes)
 
 
 def visibility_map(grid: BEVGrid, boxes: Boxes3D) -> torch.Tensor:
@@ -94,6 +95,8 @@ class BEVFrameDataset(Dataset):
             baseline: target-rig images with the source rig's intrinsics and extrinsics).
         seed: base seed of the augmentations; each draw also uses torch's RNG (seeded per
             DataLoader worker), so epochs and workers differ but a seeded run repeats.
+        labels: the data's label definition (which boxes are labelled, how they fill cells);
+            default every box by cell centres.
     """
 
     def __init__(
@@ -105,8 +108,9 @@ class BEVFrameDataset(Dataset):
         extrinsic_augment: ExtrinsicAugmentation | None = None,
         calibration_rig=None,
         seed: int = 0,
+        labels: LabelDefinition | None = None,
     ):
-        self.frames, self.grid = frames, grid
+        self.frames, self.grid, self.labels = frames, grid, labels
         self.image_size = tuple(image_size) if image_size is not None else None
         self.augment, self.extrinsic_augment = augment, extrinsic_augment
         self.calibration_rig, self.seed = calibration_rig, seed
@@ -149,7 +153,10 @@ class BEVFrameDataset(Dataset):
             K = np.stack([a @ k for a, k in zip(A, K)])
         identity = out_size == in_size and all(np.allclose(a, np.eye(3)) for a in A)
         images = frame.images.float() if identity else warp_images(frame.images.float(), A, out_size)
-        bev, visibility = labels_and_visibility(self.grid, boxes)
+        if self.labels is None:
+            bev, visibility = labels_and_visibility(self.grid, boxes)
+        else:
+            bev, visibility = self.labels.labels_and_visibility(self.grid, boxes)
         return {
             "images": images,
             "intrinsics": torch.from_numpy(K).float(),

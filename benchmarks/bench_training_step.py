@@ -1,0 +1,213 @@
+"""Where one training step goes: data loading, image encoder, pooling, BEV encoder, loss, optimiser.
+
+The step is the one ``vrkit run`` trains: the recipe's source train stage, built by
+``vrkit.runner.stages.training_setup`` (same dataset, loader, model and loss), on frames the
+runner prepares (fewer training scenes than the recipe, which changes no per-step cost). Each
+part of the LSS step is timed forward and backward on its own: the graph is cut between the
+parts, and each part's backward is run from the gradient the next part sent back, so the parts
+add up to one step. The same step under Lightning (``trainer.fit``, per-step wall time from a
+callback) shows what the framework adds. With ``--compile`` it also times ``torch.compile`` of
+the model: the first (compiling) step, the steady step, and whether the compile time is paid
+back within the recipe's step count.
+
+Run: ``.venv/bin/python benchmarks/bench_training_step.py [--recipe recipes/pitch_sweep.yaml]
+[--steps 20] [--compile]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from vrkit.recipes import build_plan, load_recipe
+from vrkit.runner import execute, stage_folders
+from vrkit.runner.stages import StageContext, training_setup
+
+PARTS = ("data", "image encoder", "pooling", "BEV encoder", "loss", "optimiser")
+
+
+def prepared_setup(recipe_path: str, out: Path, scenes: int):
+    overrides = ["experiments=[{kind: source}]", "rigs.sweeps=[]", "rigs.targets=[]", f"data.options.scenes.train={scenes}",
+                 "outputs.plots=false", "outputs.html=false", "outputs.examples=0", "trainer.enable_progress_bar=false"]
+    recipe = load_recipe(recipe_path, overrides)
+    plan = build_plan(recipe)
+    train = plan.of_kind("train")[0]
+    execute(plan.select(list(train.deps)), recipe, out, quiet=True)
+    folders = stage_folders(plan, out)
+    work = out / "bench"
+    work.mkdir(parents=True, exist_ok=True)
+    ctx = StageContext(recipe=recipe, stage=train, deps={d: folders[d] for d in train.deps}, out=work)
+    return recipe, ctx
+
+
+def _now(sync) -> float:
+    sync()
+    return time.perf_counter()
+
+
+def profile_step(setup, batches, steps: int, sync) -> dict[str, list[float]]:
+    """Milliseconds per part per step, the graph cut between parts."""
+    model, task = setup.model, setup.task
+    opt = torch.optim.AdamW(task.parameters(), lr=setup.spec.lr, weight_decay=setup.spec.weight_decay)
+    times: dict[str, list[float]] = {p: [] for p in PARTS}
+    it = iter(batches)
+    for step in range(steps):
+        t0 = _now(sync)
+        try:
+            batch = next(it)
+        except StopIteration:
+            it = iter(batches)
+            batch = next(it)
+        t1 = _now(sync)
+        images, K, E = batch["images"], batch["intrinsics"], batch["extrinsics"]
+        depth, context = model.lift(images)
+        d_in, c_in = depth.detach().requires_grad_(True), context.detach().requires_grad_(True)
+        t2 = _now(sync)
+        bev = model.splat(d_in, c_in, K, E, (images.shape[-1], images.shape[-2]))
+        bev_in = bev.detach().requires_grad_(True)
+        t3 = _now(sync)
+        logits = model.bev_encoder(bev_in)
+        logits_in = logits.detach().requires_grad_(True)
+        t4 = _now(sync)
+        target, mask = task._targets(batch)
+        loss = task._loss(logits_in, target, mask)
+        loss.backward()
+        t5 = _now(sync)
+        logits.backward(logits_in.grad)
+        t6 = _now(sync)
+        bev.backward(bev_in.grad)
+        t7 = _now(sync)
+        torch.autograd.backward([depth, context], [d_in.grad, c_in.grad])
+        t8 = _now(sync)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        t9 = _now(sync)
+        if step == 0:
+            continue  # warm-up: allocator, pooling plan, first-touch costs
+        for part, ms in zip(PARTS, ((t1 - t0), (t2 - t1) + (t8 - t7), (t3 - t2) + (t7 - t6), (t4 - t3) + (t6 - t5), t5 - t4, t9 - t8)):
+            times[part].append(ms * 1000)
+    return times
+
+
+def lightning_step(setup, steps: int) -> tuple[list[float], float]:
+    """Per-step wall milliseconds of ``trainer.fit`` and the time of the whole fit (seconds)."""
+    import lightning as L
+
+    class Clock(L.Callback):
+        def __init__(self):
+            self.times: list[float] = []
+            self._t = 0.0
+
+        def on_train_batch_start(self, *args):
+            self._t = time.perf_counter()
+
+        def on_train_batch_end(self, *args):
+            self.times.append((time.perf_counter() - self._t) * 1000)
+
+    clock = Clock()
+    options = dict(setup.trainer_options, max_steps=steps, callbacks=[clock], enable_progress_bar=False)
+    trainer = L.Trainer(**options)
+    start = time.perf_counter()
+    trainer.fit(setup.task, train_dataloaders=setup.loader)
+    return clock.times[1:], time.perf_counter() - start
+
+
+def compiled_steps(setup, batches, steps: int) -> tuple[float, list[float]]:
+    """(first step seconds, steady-step milliseconds) of ``torch.compile``-d forward + backward + optimiser."""
+    model = torch.compile(setup.model)
+    task = setup.task
+    opt = torch.optim.AdamW(model.parameters(), lr=setup.spec.lr)
+    out, first = [], 0.0
+    it = iter(batches)
+    for step in range(steps):
+        try:
+            batch = next(it)
+        except StopIteration:
+            it = iter(batches)
+            batch = next(it)
+        t = time.perf_counter()
+        logits = model(batch["images"], batch["intrinsics"], batch["extrinsics"])
+        target, mask = task._targets(batch)
+        task._loss(logits, target, mask).backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        if step == 0:
+            first = time.perf_counter() - t
+        else:
+            out.append((time.perf_counter() - t) * 1000)
+    return first, out
+
+
+def eager_steps(setup, batches, steps: int) -> list[float]:
+    model, task = setup.model, setup.task
+    opt = torch.optim.AdamW(model.parameters(), lr=setup.spec.lr)
+    out = []
+    for step, batch in zip(range(steps), _cycle(batches)):
+        t = time.perf_counter()
+        logits = model(batch["images"], batch["intrinsics"], batch["extrinsics"])
+        target, mask = task._targets(batch)
+        task._loss(logits, target, mask).backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        if step:
+            out.append((time.perf_counter() - t) * 1000)
+    return out
+
+
+def _cycle(iterable):
+    while True:
+        yield from iterable
+
+
+def _fmt(ms: list[float]) -> str:
+    return f"{statistics.median(ms):7.1f} [{min(ms):.1f}-{max(ms):.1f}]"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--recipe", default="recipes/pitch_sweep.yaml")
+    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--scenes", type=int, default=8, help="training scenes rendered for the benchmark")
+    parser.add_argument("--out", default="runs/bench_training_step")
+    parser.add_argument("--compile", action="store_true", help="also time torch.compile")
+    args = parser.parse_args()
+    recipe, ctx = prepared_setup(args.recipe, Path(args.out), args.scenes)
+    setup = training_setup(ctx)
+    if not all(hasattr(setup.model, a) for a in ("lift", "splat", "bev_encoder")):
+        raise SystemExit(f"{args.recipe}: the part-by-part profile knows the compact LSS (lift, splat, bev_encoder); got {type(setup.model).__name__}")
+    sync = torch.cuda.synchronize if torch.cuda.is_available() else (lambda: None)
+    b, steps = setup.spec.batch_size, recipe.train.max_steps
+    size = tuple(setup.dataset[0]["images"].shape[-2:])
+    print(f"{args.recipe}: source train stage, batch {b}, images {size[1]}x{size[0]}, {len(setup.dataset)} frames, "
+          f"threads {torch.get_num_threads()}, loader workers {setup.spec.num_workers}")
+    torch.manual_seed(0)
+    parts = profile_step(setup, setup.loader, args.steps + 1, sync)
+    total = sum(statistics.median(v) for v in parts.values())
+    print(f"\none step, part by part (forward + backward), ms: median [min-max] of {args.steps}")
+    for part, ms in parts.items():
+        print(f"  {part:<14} {_fmt(ms):>22}  {100 * statistics.median(ms) / total:5.1f}%")
+    print(f"  {'sum':<14} {total:7.1f}")
+    eager = eager_steps(setup, setup.loader, args.steps + 1)
+    light, fit_s = lightning_step(setup, args.steps + 1)
+    print(f"\nwhole step (data loading outside): plain loop {_fmt(eager)} ms; under Lightning {_fmt(light)} ms "
+          f"({statistics.median(light) / statistics.median(eager):.2f}x the plain loop; fit() of {args.steps + 1} steps took {fit_s:.1f} s)")
+    print(f"the recipe's {steps} steps at the Lightning median: {steps * statistics.median(light) / 1000:.0f} s of stepping")
+    if args.compile:
+        try:
+            first, steady = compiled_steps(setup, setup.loader, args.steps + 1)
+        except Exception as e:  # noqa: BLE001 - a missing compiler or an unsupported op is a result here
+            print(f"torch.compile: failed ({type(e).__name__}: {str(e).splitlines()[0][:160]})")
+        else:
+            saved = statistics.median(eager) - statistics.median(steady)
+            payback = first * 1000 / saved if saved > 0 else float("inf")
+            verdict = f"paid back after {payback:.0f} steps" if saved > 0 else "never paid back (no faster)"
+            print(f"torch.compile: first step {first:.1f} s, then {_fmt(steady)} ms against eager {_fmt(eager)} ms: "
+                  f"{verdict}; the recipe runs {steps} steps -> {'keep' if payback < steps else 'do not keep'}")
+
+
+if __name__ == "__main__":
+    main()
