@@ -17,7 +17,11 @@ Run: ``.venv/bin/python benchmarks/bench_training_step.py [--recipe recipes/pitc
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -38,8 +42,7 @@ def prepared_setup(recipe_path: str, out: Path, scenes: int):
     train = plan.of_kind("train")[0]
     execute(plan.select(list(train.deps)), recipe, out, quiet=True)
     folders = stage_folders(plan, out)
-    work = out / "bench"
-    work.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix="vrkit-bench-train-"))  # not in the run folder, which holds vrkit's files only
     ctx = StageContext(recipe=recipe, stage=train, deps={d: folders[d] for d in train.deps}, out=work)
     return recipe, ctx
 
@@ -174,9 +177,14 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=8, help="training scenes rendered for the benchmark")
     parser.add_argument("--out", default="runs/bench_training_step")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile")
+    parser.add_argument("--compile-child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     recipe, ctx = prepared_setup(args.recipe, Path(args.out), args.scenes)
     setup = training_setup(ctx)
+    if args.compile_child:
+        first, steady = compiled_steps(setup, setup.loader, args.steps + 1)
+        print(json.dumps({"first_s": first, "steady_ms": steady}))
+        return
     if not all(hasattr(setup.model, a) for a in ("lift", "splat", "bev_encoder")):
         raise SystemExit(f"{args.recipe}: the part-by-part profile knows the compact LSS (lift, splat, bev_encoder); got {type(setup.model).__name__}")
     sync = torch.cuda.synchronize if torch.cuda.is_available() else (lambda: None)
@@ -197,17 +205,24 @@ def main() -> None:
           f"({statistics.median(light) / statistics.median(eager):.2f}x the plain loop; fit() of {args.steps + 1} steps took {fit_s:.1f} s)")
     print(f"the recipe's {steps} steps at the Lightning median: {steps * statistics.median(light) / 1000:.0f} s of stepping")
     if args.compile:
-        try:
-            first, steady = compiled_steps(setup, setup.loader, args.steps + 1)
-        except Exception as e:  # noqa: BLE001 - a missing compiler or an unsupported op is a result here
-            print(f"torch.compile: failed ({type(e).__name__}: {str(e).splitlines()[0][:160]})")
-        else:
-            saved = statistics.median(eager) - statistics.median(steady)
-            payback = first * 1000 / saved if saved > 0 else float("inf")
-            verdict = f"paid back after {payback:.0f} steps" if saved > 0 else "never paid back (no faster)"
-            print(f"torch.compile: first step {first:.1f} s, then {_fmt(steady)} ms against eager {_fmt(eager)} ms: "
-                  f"{verdict}; the recipe runs {steps} steps -> {'keep' if payback < steps else 'do not keep'}")
-
+        # In a child process: in this torch build the compiled step can die of a signal, which
+        # must be reported, not end the benchmark.
+        cmd = [sys.executable, __file__, "--recipe", args.recipe, "--steps", str(args.steps), "--scenes", str(args.scenes),
+               "--out", args.out, "--compile-child"]
+        child = subprocess.run(cmd, capture_output=True, text=True)
+        lines = [ln for ln in child.stdout.splitlines() if ln.startswith("{")]
+        if child.returncode != 0 or not lines:
+            why = f"killed by signal {-child.returncode}" if child.returncode < 0 else f"exit status {child.returncode}"
+            last = (child.stderr.strip().splitlines() or [""])[-1][:160]
+            print(f"torch.compile: the compiled step failed ({why}{': ' + last if last else ''}); not kept")
+            return
+        got = json.loads(lines[-1])
+        first, steady = got["first_s"], got["steady_ms"]
+        saved = statistics.median(eager) - statistics.median(steady)
+        payback = first * 1000 / saved if saved > 0 else float("inf")
+        verdict = f"paid back after {payback:.0f} steps" if saved > 0 else "never paid back (no faster)"
+        print(f"torch.compile: first step {first:.1f} s, then {_fmt(steady)} ms against eager {_fmt(eager)} ms: "
+              f"{verdict}; the recipe runs {steps} steps -> {'keep' if payback < steps else 'do not keep'}")
 
 if __name__ == "__main__":
     main()

@@ -12,6 +12,7 @@ from vrkit.geometry.transforms import OPENCV_TO_EGO, make_transform, rotation_z
 from vrkit.rig import preset
 from vrkit.testing import parametrize_with_checks
 from vrkit_lss import FrustumPooler, LSSModel, cell_assignment, depth_values, frustum_points, splat
+from vrkit_lss.pooling import SparsePlan
 
 GRID = BEVGrid(x=(0.0, 24.0), y=(-12.0, 12.0), resolution=1.0)
 
@@ -204,3 +205,21 @@ def test_sparse_pooling_with_no_point_on_the_grid_and_in_half_precision():
     half = pooler.pool(depth.detach().bfloat16(), context.detach().bfloat16(), K[None, None].float(), E[None, None].float(), (64, 32))
     assert half.dtype == torch.bfloat16 and full.abs().sum() > 0
     torch.testing.assert_close(half.float(), full, rtol=2e-2, atol=2e-2)
+
+
+def test_a_batch_sparse_plan_is_its_samples_plans_concatenated():
+    K, E = _two_rigs()
+    grid = BEVGrid(x=(-24.0, 24.0), y=(-24.0, 24.0), resolution=1.0)
+    pooler = FrustumPooler(grid, depth_values(2.0, 18.0, 4.0), 8, spread=2)
+    order = [0, 1, 1, 0]
+    plan = pooler.sparse_plan(K[order], E[order], (64, 32), (4, 8))
+    # the same plan sorted from scratch over the whole batch
+    src, dst = pooler.batch_index(K[order], E[order], (64, 32), 6 * 4 * 32)
+    direct = SparsePlan.build(src, dst, 4, 32, 4 * 6 * 32, 4, grid.shape[1] * grid.shape[2], unique_points=False)
+    for name in ("depth_index", "entry_of_point", "crow", "col", "t_order", "t_crow", "t_col", "cell_batch", "cell_index"):
+        torch.testing.assert_close(getattr(plan, name), getattr(direct, name), msg=name)
+    assert (plan.pixels, plan.batch, plan.unique_points) == (direct.pixels, 4, False)
+    # a valid CSR matrix and transpose (torch checks the invariants on request)
+    values = torch.rand(len(plan.col), dtype=torch.float64)
+    torch.sparse_csr_tensor(plan.crow, plan.col, values, (plan.occupied, plan.pixels), check_invariants=True)
+    torch.sparse_csr_tensor(plan.t_crow, plan.t_col, values[plan.t_order], (plan.pixels, plan.occupied), check_invariants=True)

@@ -242,6 +242,38 @@ class SparsePlan:
     def occupied(self) -> int:
         return len(self.cell_index)
 
+    @classmethod
+    def concat(cls, plans: "list[SparsePlan]", points_per_sample: int) -> "SparsePlan":
+        """The plan of a batch from its samples' one-sample plans, in order.
+
+        A batch's occupied cells are sorted by (sample, cell) and its pixels by (sample, pixel),
+        so each sample's CSR blocks follow the previous sample's: shifting the indices is all it
+        takes, far cheaper than sorting the batch's entries again.
+        """
+        if len(plans) == 1:
+            return plans[0]
+        entries = _starts([len(p.col) for p in plans])
+        occupied = _starts([p.occupied for p in plans])
+        pixels = _starts([p.pixels for p in plans])
+        total = plans[0].crow.new_tensor([int(entries[-1])])
+        shift = lambda name, offsets: torch.cat([getattr(p, name) + int(o) for p, o in zip(plans, offsets)])
+        rows = lambda name, offsets: torch.cat([*(getattr(p, name)[:-1] + int(o) for p, o in zip(plans, offsets)), total])
+        return cls(
+            depth_index=shift("depth_index", [b * points_per_sample for b in range(len(plans))]),
+            entry_of_point=shift("entry_of_point", entries), crow=rows("crow", entries), col=shift("col", pixels),
+            t_order=shift("t_order", entries), t_crow=rows("t_crow", entries), t_col=shift("t_col", occupied),
+            cell_batch=torch.cat([torch.full_like(p.cell_index, b) for b, p in enumerate(plans)]),
+            cell_index=torch.cat([p.cell_index for p in plans]),
+            pixels=int(pixels[-1]), batch=len(plans), cells=plans[0].cells, unique_points=all(p.unique_points for p in plans))
+
+
+def _starts(sizes: list[int]) -> list[int]:
+    """Offsets of consecutive blocks of ``sizes``, and the total last: ``[0, s0, s0 + s1, ...]``."""
+    out = [0]
+    for n in sizes:
+        out.append(out[-1] + n)
+    return out
+
 
 def _offsets(sorted_rows: torch.Tensor, n: int) -> torch.Tensor:
     """CSR row offsets ``[n + 1]`` of entries whose rows are ``sorted_rows``."""
@@ -359,12 +391,14 @@ class FrustumPooler:
         self.step = float(step)
         self.cache_size, self.method = cache_size, method
         self._cache: OrderedDict[tuple, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
+        self._sample_plans: OrderedDict[tuple, SparsePlan] = OrderedDict()
         self._plans: OrderedDict[tuple, PoolingPlan | SparsePlan] = OrderedDict()
         self.hits = self.misses = 0
 
     def clear(self) -> None:
         """Forget every cached assignment."""
         self._cache.clear()
+        self._sample_plans.clear()
         self._plans.clear()
 
     def sample_index(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -416,13 +450,33 @@ class FrustumPooler:
         return self._batch_plan("segment", intrinsics, extrinsics, image_size, build)
 
     def sparse_plan(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], feature_size: tuple[int, int]) -> SparsePlan:
-        """The :class:`SparsePlan` of a batch whose feature maps are ``feature_size = (h, w)``."""
+        """The :class:`SparsePlan` of a batch whose feature maps are ``feature_size = (h, w)``.
+
+        Built from one plan per calibration (cached like the assignment), so a batch of known
+        calibrations in a new order (random flips, shuffled rigs) costs a concatenation."""
+        b, n = intrinsics.shape[:2]
+        hw = feature_size[0] * feature_size[1]
+        points = n * len(self.depths) * hw
+
         def build() -> SparsePlan:
-            b, n = intrinsics.shape[:2]
-            hw = feature_size[0] * feature_size[1]
-            src, dst = self.batch_index(intrinsics, extrinsics, image_size, n * len(self.depths) * hw)
-            return SparsePlan.build(src, dst, len(self.depths), hw, b * n * hw, b, self._cells, unique_points=self.spread == 1)
+            return SparsePlan.concat([self._sample_sparse_plan(intrinsics[i], extrinsics[i], image_size, hw) for i in range(b)], points)
         return self._batch_plan("sparse", intrinsics, extrinsics, image_size, build)
+
+    def _sample_sparse_plan(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], hw: int) -> SparsePlan:
+        K = intrinsics.detach().to("cpu", torch.float64)
+        E = extrinsics.detach().to("cpu", torch.float64)
+        key = (hw, *self._key(K, E, image_size, intrinsics.device))
+        plan = self._sample_plans.get(key)
+        if plan is None:
+            point_index, cell_index = self.sample_index(intrinsics, extrinsics, image_size, intrinsics.device)
+            n = intrinsics.shape[0]
+            plan = SparsePlan.build(point_index, cell_index, len(self.depths), hw, n * hw, 1, self._cells, unique_points=self.spread == 1)
+            self._sample_plans[key] = plan
+            if len(self._sample_plans) > self.cache_size:
+                self._sample_plans.popitem(last=False)
+        else:
+            self._sample_plans.move_to_end(key)
+        return plan
 
     @property
     def _cells(self) -> int:
