@@ -202,7 +202,8 @@ def _render_ahead(recipe: Recipe, todo: Sequence[Stage], adapters: dict[str, Any
     if not prepares:
         return
     start = time.perf_counter()
-    frames, scenes = render_ahead_of(recipe, prepares, adapters, jobs)
+    progress.task(f"rendering the frames of {len(prepares)} prepare stage(s), scene by scene")
+    frames, scenes = render_ahead_of(recipe, prepares, adapters, jobs, progress.update)
     if frames:
         progress._print(f"rendered {frames} frame(s) of {scenes} scene(s) for {len(prepares)} prepare stage(s) "
                         f"in {format_seconds(time.perf_counter() - start)} ({min(jobs, scenes)} process(es))")

@@ -24,7 +24,7 @@ def format_seconds(seconds: float) -> str:
 
 
 #: Rough first guesses (seconds) per kind before anything was measured.
-_GUESS = {"prepare": 30.0, "fit": 60.0, "transform": 20.0, "train": 120.0, "evaluate": 10.0, "report": 5.0}
+_GUESS = {"prepare": 5.0, "fit": 60.0, "transform": 20.0, "train": 120.0, "evaluate": 2.0, "report": 5.0}
 
 
 class Progress:
@@ -57,6 +57,10 @@ class Progress:
     def start(self, stage_id: str, kind: str) -> None:
         self._stage, self._start, self._last = stage_id, time.perf_counter(), 0.0
         self._print(f"[{self.index + 1}/{self.total}] {stage_id} ... (about {format_seconds(self.remaining())} left)")
+
+    def task(self, name: str) -> None:
+        """Start work that is not a stage (it has no number): ``update`` then reports under ``name``."""
+        self._stage, self._start, self._last = name, time.perf_counter(), 0.0
 
     def update(self, done: int, total: int) -> None:
         now = time.perf_counter()
