@@ -148,19 +148,20 @@ def evaluate(synths: Mapping[str, Any], source_frames: Sequence, targets: Mappin
     results: dict[str, dict[str, dict[str, float]]] = {m: {} for m in synths}
     seconds = {m: 0.0 for m in synths}
     count = 0
-    for tname, truths in tqdm(targets.items(), desc="nvs-eval", unit="target", disable=not progress):
-        acc: dict[str, list[dict[str, float]]] = {m: [] for m in synths}
-        for src, truth in zip(source_frames, truths):
-            count += 1
-            focus = _focus(truth, focus_ids)
-            for m, synth in synths.items():
-                t0 = time.perf_counter()
-                out = _apply(synth, src, truth.rig)
-                seconds[m] += time.perf_counter() - t0
-                acc[m].append(nvs_metrics(out.images, truth.images, out.valid, out.depth, truth.depth, focus=focus))
-        for m in synths:
-            results[m][tname] = {k: float(np.nanmean([r[k] for r in acc[m]])) if any(not math.isnan(r[k]) for r in acc[m]) else math.nan
-                                 for k in acc[m][0]}
+    with tqdm(targets.items(), desc="nvs-eval", unit="target", disable=not progress) as bar:  # closed before any error line
+        for tname, truths in bar:
+            acc: dict[str, list[dict[str, float]]] = {m: [] for m in synths}
+            for src, truth in zip(source_frames, truths):
+                count += 1
+                focus = _focus(truth, focus_ids)
+                for m, synth in synths.items():
+                    t0 = time.perf_counter()
+                    out = _apply(synth, src, truth.rig)
+                    seconds[m] += time.perf_counter() - t0
+                    acc[m].append(nvs_metrics(out.images, truth.images, out.valid, out.depth, truth.depth, focus=focus))
+            for m in synths:
+                results[m][tname] = {k: float(np.nanmean([r[k] for r in acc[m]])) if any(not math.isnan(r[k]) for r in acc[m]) else math.nan
+                                     for k in acc[m][0]}
     return results, {m: s / max(count, 1) for m, s in seconds.items()}
 
 

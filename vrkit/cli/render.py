@@ -92,32 +92,34 @@ def run(args: argparse.Namespace) -> int:
                           f"(0:{len(frames)})", key="--frames")
     grid = BEVGrid()
     out = Path(args.out)
-    for k in tqdm(indices, desc="render", unit="frame"):
-        f = frames[k]
-        folder = out / f"{k:04d}"
-        for c, cam in enumerate(f.rig.cameras):
-            rgb = (f.images[c].permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)[..., ::-1]
-            atomic_write_bytes(folder / f"{cam.name}_rgb.png", cv2.imencode(".png", rgb)[1].tobytes())
-            depth = np.clip(f.depth[c, 0].numpy() * 1000 + 0.5, 0, 65535).astype(np.uint16)
-            atomic_write_bytes(folder / f"{cam.name}_depth.png", cv2.imencode(".png", depth)[1].tobytes())
-            sem = np.clip(f.semantics[c, 0].numpy(), 0, 255).astype(np.uint8)
-            atomic_write_bytes(folder / f"{cam.name}_semantic.png", cv2.imencode(".png", sem)[1].tobytes())
-        bev = grid.rasterize(f.boxes, min_visibility=0.0)[0].numpy()
-        # Pictures show forward up, left left: row = -x, column = -y.
-        atomic_write_bytes(folder / "bev.png", cv2.imencode(".png", (bev[::-1, ::-1] * 255).astype(np.uint8))[1].tobytes())
-        info = {
-            "token": f.token,
-            "timestamp": f.timestamp,
-            "rig": f.rig.to_dict(),
-            "ego_pose": f.ego_pose.tolist(),
-            "semantic_classes": list(classes),
-            "bev_grid": grid.to_dict(),
-            "boxes": [
-                {"category": cat, "instance": int(i), "center": c.tolist(), "size": s.tolist(),
-                 "yaw_deg": math.degrees(float(y)), "visibility": float(v)}
-                for cat, i, c, s, y, v in zip(f.boxes.category, f.boxes.instance, f.boxes.center, f.boxes.size, f.boxes.yaw, f.boxes.visibility)
-            ],
-        }
-        atomic_write_text(folder / "frame.json", json.dumps(info, indent=1))
+    # A context manager: a failing frame closes the bar first, so the error gets a line of its own.
+    with tqdm(indices, desc="render", unit="frame") as bar:
+        for k in bar:
+            f = frames[k]
+            folder = out / f"{k:04d}"
+            for c, cam in enumerate(f.rig.cameras):
+                rgb = (f.images[c].permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)[..., ::-1]
+                atomic_write_bytes(folder / f"{cam.name}_rgb.png", cv2.imencode(".png", rgb)[1].tobytes())
+                depth = np.clip(f.depth[c, 0].numpy() * 1000 + 0.5, 0, 65535).astype(np.uint16)
+                atomic_write_bytes(folder / f"{cam.name}_depth.png", cv2.imencode(".png", depth)[1].tobytes())
+                sem = np.clip(f.semantics[c, 0].numpy(), 0, 255).astype(np.uint8)
+                atomic_write_bytes(folder / f"{cam.name}_semantic.png", cv2.imencode(".png", sem)[1].tobytes())
+            bev = grid.rasterize(f.boxes, min_visibility=0.0)[0].numpy()
+            # Pictures show forward up, left left: row = -x, column = -y.
+            atomic_write_bytes(folder / "bev.png", cv2.imencode(".png", (bev[::-1, ::-1] * 255).astype(np.uint8))[1].tobytes())
+            info = {
+                "token": f.token,
+                "timestamp": f.timestamp,
+                "rig": f.rig.to_dict(),
+                "ego_pose": f.ego_pose.tolist(),
+                "semantic_classes": list(classes),
+                "bev_grid": grid.to_dict(),
+                "boxes": [
+                    {"category": cat, "instance": int(i), "center": c.tolist(), "size": s.tolist(),
+                     "yaw_deg": math.degrees(float(y)), "visibility": float(v)}
+                    for cat, i, c, s, y, v in zip(f.boxes.category, f.boxes.instance, f.boxes.center, f.boxes.size, f.boxes.yaw, f.boxes.visibility)
+                ],
+            }
+            atomic_write_text(folder / "frame.json", json.dumps(info, indent=1))
     print(f"wrote {len(indices)} frame(s) of rig {rig.name} to {out}")
     return 0
