@@ -223,3 +223,20 @@ def test_a_batch_sparse_plan_is_its_samples_plans_concatenated():
     values = torch.rand(len(plan.col), dtype=torch.float64)
     torch.sparse_csr_tensor(plan.crow, plan.col, values, (plan.occupied, plan.pixels), check_invariants=True)
     torch.sparse_csr_tensor(plan.t_crow, plan.t_col, values[plan.t_order], (plan.pixels, plan.occupied), check_invariants=True)
+
+
+def test_sparse_plans_are_cached_per_calibration_and_bounded():
+    K, E = _front_camera()
+    pooler = FrustumPooler(GRID, depth_values(2.0, 18.0, 4.0), 8, cache_size=3)
+    depth, context = torch.rand(2, 1, 4, 4, 8), torch.rand(2, 1, 5, 4, 8)
+    Kb, Eb = K[None, None].expand(2, 1, 3, 3).float(), E[None, None].expand(2, 1, 4, 4).float()
+    a = pooler.pool(depth, context, Kb, Eb, (64, 32))
+    assert (pooler.misses, pooler.hits) == (1, 1)  # the two samples share the rig
+    b = pooler.pool(depth, context, Kb, Eb, (64, 32))
+    assert (pooler.misses, pooler.hits) == (1, 3)  # the batch's plan, found whole
+    torch.testing.assert_close(a, b)
+    for k in range(5):  # new calibrations every batch, as under extrinsic augmentation
+        moved = Eb.clone()
+        moved[:, :, 2, 3] += 0.1 * (k + 1)
+        pooler.pool(depth, context, Kb, moved, (64, 32))
+    assert pooler.misses == 6 and len(pooler._sample_plans) == 3

@@ -32,6 +32,7 @@ a cached index; with ``"sparse"`` sub-points of one pixel in one cell merge into
 from __future__ import annotations
 
 from collections import OrderedDict
+import dataclasses
 from dataclasses import dataclass
 
 import warnings
@@ -242,6 +243,11 @@ class SparsePlan:
     def occupied(self) -> int:
         return len(self.cell_index)
 
+    def to(self, device: torch.device | str) -> "SparsePlan":
+        """The plan with its index tensors on ``device``."""
+        return dataclasses.replace(self, **{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)
+                                            if isinstance(getattr(self, f.name), torch.Tensor)})
+
     @classmethod
     def concat(cls, plans: "list[SparsePlan]", points_per_sample: int) -> "SparsePlan":
         """The plan of a batch from its samples' one-sample plans, in order.
@@ -353,7 +359,9 @@ class FrustumPooler:
         depths: ``[D]`` depth hypotheses (metres).
         stride: feature-map stride.
         z_range: the height band kept (metres).
-        cache_size: calibrations remembered (least recently used are forgotten).
+        cache_size: calibrations remembered (least recently used are forgotten): a fixed rig
+            needs one or two (flipped), a multi-rig set one per rig; randomly augmented
+            extrinsics never repeat, so a large cache would only hold memory.
         method: ``"sparse"`` (default: a sparse matrix product, no outer product),
             ``"segment"`` (gather + segment sum of the outer product) or ``"index_add"`` (one
             ``index_add_`` of it); all give the same sums (module docstring).
@@ -377,7 +385,7 @@ class FrustumPooler:
     must not depend on the features' precision or device.
     """
 
-    def __init__(self, grid: BEVGrid, depths: torch.Tensor, stride: int, z_range: tuple[float, float] = (-10.0, 10.0), cache_size: int = 256,
+    def __init__(self, grid: BEVGrid, depths: torch.Tensor, stride: int, z_range: tuple[float, float] = (-10.0, 10.0), cache_size: int = 64,
                  method: str = "sparse", spread: int = 1, step: float | None = None):
         if method not in POOLING_METHODS:
             raise ConfigError(f"pooling method must be one of {', '.join(POOLING_METHODS)}, got {method!r}", key="model.pooling")
@@ -468,13 +476,17 @@ class FrustumPooler:
         key = (hw, *self._key(K, E, image_size, intrinsics.device))
         plan = self._sample_plans.get(key)
         if plan is None:
-            point_index, cell_index = self.sample_index(intrinsics, extrinsics, image_size, intrinsics.device)
+            self.misses += 1
+            # Straight from the geometry: the plan holds the assignment, which need not be cached twice.
+            point_index, cell_index = self.assign(intrinsics.detach().cpu(), extrinsics.detach().cpu(), image_size)
             n = intrinsics.shape[0]
-            plan = SparsePlan.build(point_index, cell_index, len(self.depths), hw, n * hw, 1, self._cells, unique_points=self.spread == 1)
+            plan = SparsePlan.build(point_index, cell_index, len(self.depths), hw, n * hw, 1, self._cells,
+                                    unique_points=self.spread == 1).to(intrinsics.device)
             self._sample_plans[key] = plan
             if len(self._sample_plans) > self.cache_size:
                 self._sample_plans.popitem(last=False)
         else:
+            self.hits += 1
             self._sample_plans.move_to_end(key)
         return plan
 
