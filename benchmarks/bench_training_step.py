@@ -57,14 +57,10 @@ def profile_step(setup, batches, steps: int, sync) -> dict[str, list[float]]:
     model, task = setup.model, setup.task
     opt = torch.optim.AdamW(task.parameters(), lr=setup.spec.lr, weight_decay=setup.spec.weight_decay)
     times: dict[str, list[float]] = {p: [] for p in PARTS}
-    it = iter(batches)
+    stream = _cycle(batches)
     for step in range(steps):
         t0 = _now(sync)
-        try:
-            batch = next(it)
-        except StopIteration:
-            it = iter(batches)
-            batch = next(it)
+        batch = next(stream)
         t1 = _now(sync)
         images, K, E = batch["images"], batch["intrinsics"], batch["extrinsics"]
         depth, context = model.lift(images)
@@ -119,46 +115,31 @@ def lightning_step(setup, steps: int) -> tuple[list[float], float]:
     return clock.times[1:], time.perf_counter() - start
 
 
-def compiled_steps(setup, batches, steps: int) -> tuple[float, list[float]]:
-    """(first step seconds, steady-step milliseconds) of ``torch.compile``-d forward + backward + optimiser."""
-    model = torch.compile(setup.model)
+def timed_steps(setup, batches, steps: int, model=None) -> list[float]:
+    """Wall milliseconds of each whole step (forward, loss, backward, optimiser), data loading outside."""
+    model = model or setup.model
     task = setup.task
     opt = torch.optim.AdamW(model.parameters(), lr=setup.spec.lr)
-    out, first = [], 0.0
-    it = iter(batches)
-    for step in range(steps):
-        try:
-            batch = next(it)
-        except StopIteration:
-            it = iter(batches)
-            batch = next(it)
+    out = []
+    for _, batch in zip(range(steps), _cycle(batches)):
         t = time.perf_counter()
         logits = model(batch["images"], batch["intrinsics"], batch["extrinsics"])
         target, mask = task._targets(batch)
         task._loss(logits, target, mask).backward()
         opt.step()
         opt.zero_grad(set_to_none=True)
-        if step == 0:
-            first = time.perf_counter() - t
-        else:
-            out.append((time.perf_counter() - t) * 1000)
-    return first, out
+        out.append((time.perf_counter() - t) * 1000)
+    return out
 
 
 def eager_steps(setup, batches, steps: int) -> list[float]:
-    model, task = setup.model, setup.task
-    opt = torch.optim.AdamW(model.parameters(), lr=setup.spec.lr)
-    out = []
-    for step, batch in zip(range(steps), _cycle(batches)):
-        t = time.perf_counter()
-        logits = model(batch["images"], batch["intrinsics"], batch["extrinsics"])
-        target, mask = task._targets(batch)
-        task._loss(logits, target, mask).backward()
-        opt.step()
-        opt.zero_grad(set_to_none=True)
-        if step:
-            out.append((time.perf_counter() - t) * 1000)
-    return out
+    return timed_steps(setup, batches, steps)[1:]  # the first step pays one-off costs
+
+
+def compiled_steps(setup, batches, steps: int) -> tuple[float, list[float]]:
+    """(first step seconds, steady-step milliseconds) of the ``torch.compile``-d model: the first step compiles."""
+    times = timed_steps(setup, batches, steps, model=torch.compile(setup.model))
+    return times[0] / 1000, times[1:]
 
 
 def _cycle(iterable):
