@@ -33,29 +33,52 @@ def box(lo, hi) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
-def prism(profile_xz, y0: float, y1: float) -> tuple[np.ndarray, np.ndarray]:
-    """A convex x-z profile (counter-clockwise seen from +y) extruded from ``y0`` to ``y1``."""
-    p = np.asarray(profile_xz, float)
-    n = len(p)
-    v = np.concatenate([np.c_[p[:, 0], np.full(n, y0), p[:, 1]], np.c_[p[:, 0], np.full(n, y1), p[:, 1]]])
+# Towns hold thousands of these shapes: the faces depend on the vertex count alone and are built
+# once per count (callers get copies), and the vertices are filled in place, not through np.c_.
+
+
+@functools.lru_cache(maxsize=None)
+def _prism_faces(n: int) -> np.ndarray:
     faces = [[0, k + 1, k] for k in range(1, n - 1)] + [[n, n + k, n + k + 1] for k in range(1, n - 1)]
     for k in range(n):
         a, b = k, (k + 1) % n
         faces += [[a, b, n + b], [a, n + b, n + a]]
-    return v, np.array(faces)
+    return np.array(faces)
 
 
-def cylinder(radius: float, length: float, sides: int = 8, axis: str = "z") -> tuple[np.ndarray, np.ndarray]:
-    """A closed cylinder centred on the origin along ``axis``."""
+def prism(profile_xz, y0: float, y1: float) -> tuple[np.ndarray, np.ndarray]:
+    """A convex x-z profile (counter-clockwise seen from +y) extruded from ``y0`` to ``y1``."""
+    p = np.asarray(profile_xz, float)
+    n = len(p)
+    v = np.empty((2 * n, 3))
+    v[:n, 0], v[:n, 1], v[:n, 2] = p[:, 0], y0, p[:, 1]
+    v[n:, 0], v[n:, 1], v[n:, 2] = p[:, 0], y1, p[:, 1]
+    return v, _prism_faces(n).copy()
+
+
+@functools.lru_cache(maxsize=None)
+def _cylinder_template(sides: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(cos, sin, faces)`` of a ``sides``-gon cylinder."""
     a = np.linspace(0, 2 * np.pi, sides, endpoint=False)
-    ring = np.c_[radius * np.cos(a), radius * np.sin(a)]
-    v = np.concatenate([np.c_[ring, np.full(sides, -length / 2)], np.c_[ring, np.full(sides, length / 2)], [[0, 0, -length / 2], [0, 0, length / 2]]])
     faces = []
     for k in range(sides):
         j = (k + 1) % sides
         faces += [[k, j, sides + j], [k, sides + j, sides + k], [2 * sides, j, k], [2 * sides + 1, sides + k, sides + j]]
-    v = v[:, {"z": [0, 1, 2], "y": [0, 2, 1], "x": [2, 0, 1]}[axis]]
-    return v, np.array(faces)
+    return np.cos(a), np.sin(a), np.array(faces)
+
+
+_AXES = {"z": (0, 1, 2), "y": (0, 2, 1), "x": (2, 0, 1)}  # output column k is local column _AXES[axis][k]
+
+
+def cylinder(radius: float, length: float, sides: int = 8, axis: str = "z") -> tuple[np.ndarray, np.ndarray]:
+    """A closed cylinder centred on the origin along ``axis``."""
+    cos, sin, faces = _cylinder_template(sides)
+    local = np.empty((2 * sides + 2, 3))  # ring at -length/2, ring at +length/2, the two cap centres
+    local[: 2 * sides, 0] = np.tile(radius * cos, 2)
+    local[: 2 * sides, 1] = np.tile(radius * sin, 2)
+    local[:sides, 2], local[sides : 2 * sides, 2] = -length / 2, length / 2
+    local[2 * sides :] = [[0, 0, -length / 2], [0, 0, length / 2]]
+    return local[:, list(_AXES[axis])], faces.copy()
 
 
 @functools.lru_cache(maxsize=4)
