@@ -105,17 +105,24 @@ class BEVGrid:
         if len(weights) != len(boxes):
             raise ShapeError(f"rasterize: expected one value per box ({len(boxes)}), got {len(weights)}")
         c_total, nx, ny = self.shape
-        out = torch.zeros(self.shape, dtype=torch.float32)
+        # numpy, not torch, per box: training re-rasterises rotated boxes every sample, and a
+        # torch slice assignment costs more than the box's whole footprint test.
+        out = np.zeros(self.shape, dtype=np.float32)
         if len(boxes) == 0:
-            return out
+            return torch.from_numpy(out)
         corners = boxes.corners()[..., :2].numpy()
+        visibility = boxes.visibility.numpy()
         res, x0, y0 = self.resolution, self.x[0], self.y[0]
         # The footprint's bounding rectangle is the corners': boxes off the grid skip the hull.
         los, his = corners.min(1), corners.max(1)
         on_grid = (his[:, 0] >= self.x[0]) & (los[:, 0] <= self.x[1]) & (his[:, 1] >= self.y[0]) & (los[:, 1] <= self.y[1])
+        channel: dict[str, int | None] = {}
         for k in np.flatnonzero(on_grid):
-            c = self.class_of(boxes.category[k])
-            if c is None or float(boxes.visibility[k]) < min_visibility:
+            cat = boxes.category[k]
+            if cat not in channel:
+                channel[cat] = self.class_of(cat)
+            c = channel[cat]
+            if c is None or float(visibility[k]) < min_visibility:
                 continue
             lo, hi = los[k], his[k]
             # Only cells whose centres can fall in the footprint's bounding rectangle.
@@ -129,10 +136,9 @@ class BEVGrid:
             cj = y0 + (np.arange(j0, j1 + 1) + 0.5) * res
             px, py = np.meshgrid(ci, cj, indexing="ij")
             inside = _inside_convex(_convex_hull(corners[k]), px, py)
-            out[c, i0 : i1 + 1, j0 : j1 + 1] = torch.maximum(
-                out[c, i0 : i1 + 1, j0 : j1 + 1], torch.from_numpy(inside.astype(np.float32) * weights[k])
-            )
-        return out
+            cells = out[c, i0 : i1 + 1, j0 : j1 + 1]
+            np.maximum(cells, inside.astype(np.float32) * weights[k], out=cells)
+        return torch.from_numpy(out)
 
     def to_dict(self) -> dict:
         return {"x": list(self.x), "y": list(self.y), "resolution": self.resolution, "classes": {k: list(v) for k, v in self.classes.items()}}
@@ -149,7 +155,7 @@ class BEVGrid:
 
 def _convex_hull(points: np.ndarray) -> np.ndarray:
     """Counter-clockwise convex hull of 2D points (Andrew's monotone chain)."""
-    pts = sorted(map(tuple, np.round(points, 12)))
+    pts = sorted(map(tuple, np.round(points, 12).tolist()))  # Python floats: the same values, cheaper to compare
     if len(pts) <= 2:
         return np.asarray(pts)
 
@@ -170,9 +176,9 @@ def _convex_hull(points: np.ndarray) -> np.ndarray:
 
 def _inside_convex(hull: np.ndarray, px: np.ndarray, py: np.ndarray, eps: float = 1e-9) -> np.ndarray:
     """Points (px, py) inside or on a counter-clockwise convex polygon."""
-    inside = np.ones(px.shape, dtype=bool)
-    for a, b in zip(hull, np.roll(hull, -1, axis=0)):
-        edge = b - a
-        scale = max(float(np.hypot(*edge)), 1.0)
-        inside &= edge[0] * (py - a[1]) - edge[1] * (px - a[0]) >= -eps * scale
-    return inside
+    if len(hull) == 0:
+        return np.ones(px.shape, dtype=bool)
+    a = hull[:, :, None, None]  # every edge at once: [E, 2, 1, 1] against [h, w]
+    edge = np.roll(hull, -1, axis=0)[:, :, None, None] - a
+    scale = np.maximum(np.hypot(edge[:, 0], edge[:, 1]), 1.0)
+    return (edge[:, 0] * (py - a[:, 1]) - edge[:, 1] * (px - a[:, 0]) >= -eps * scale).all(0)
