@@ -372,6 +372,16 @@ def build_model(recipe: Recipe):
     return recipe.model.create(grid=recipe.grid)
 
 
+def initial_model(recipe: Recipe):
+    """The model a train stage starts from: built from the recipe, with ``model.checkpoint`` loaded."""
+    model = build_model(recipe)
+    if recipe.checkpoint is not None:
+        from vrkit.training import load_weights
+
+        load_weights(model, recipe.checkpoint.path, expected=recipe.model.name)
+    return model
+
+
 @dataclass
 class TrainingSetup:
     """What a train stage hands Lightning: the model, its task, the loader and the Trainer options."""
@@ -385,21 +395,14 @@ class TrainingSetup:
     trainer_options: dict[str, Any]
 
 
-def training_setup(ctx: StageContext, model=None) -> TrainingSetup:
-    """The training of a train stage, ready to fit (``benchmarks/bench_training_step.py`` profiles it).
-
-    ``model`` (default: built from the recipe, with its checkpoint loaded) is what gets trained."""
+def training_setup(ctx: StageContext) -> TrainingSetup:
+    """The training of a train stage, ready to fit (``benchmarks/bench_training_step.py`` profiles it)."""
     from vrkit.training import BEVTask
 
     r, inputs = ctx.recipe, ctx.stage.inputs
     spec, _ = _train_spec(ctx)
     mode = inputs.get("mode", "source")
-    if model is None:
-        model = build_model(r)
-        if r.checkpoint is not None:
-            from vrkit.training import load_weights
-
-            load_weights(model, r.checkpoint.path, expected=r.model.name)
+    model = initial_model(r)
     prepared = [p for d, p in ctx.deps.items() if d.startswith("prepare/")]
     transformed = [p for d, p in ctx.deps.items() if d.startswith("transform/")]
     base = ctx.prepared(prepared[0])
@@ -438,12 +441,7 @@ def run_train(ctx: StageContext) -> dict[str, Any]:
     spec, _ = _train_spec(ctx)
     mode = ctx.stage.inputs.get("mode", "source")
     if spec.max_steps == 0:  # the checkpoint evaluated as it is
-        model = build_model(r)
-        if r.checkpoint is not None:
-            from vrkit.training import load_weights
-
-            load_weights(model, r.checkpoint.path, expected=r.model.name)
-        _save_model(ctx, model)
+        _save_model(ctx, initial_model(r))
         return {"steps": 0, "frames": 0, "seconds": 0.0, "samples_per_s": None, "final_loss": None, "mode": mode,
                 "checkpoint": str(r.checkpoint.path) if r.checkpoint else None}
     setup = training_setup(ctx)
