@@ -52,3 +52,18 @@ def test_worker_processes_render_the_same_frames(tmp_path, monkeypatch):
         assert got.keys() == want.keys()
         for name in want:
             np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+
+
+def test_a_scene_that_fails_is_left_to_its_prepare_stage(tmp_path, monkeypatch):
+    from vrkit.recipes import build_plan, load_recipe
+    from vrkit.runner.stages import render_ahead_of
+
+    monkeypatch.setenv("VRKIT_CACHE", str(tmp_path / "cache"))
+    recipe = load_recipe("recipes/smoke.yaml", [f"outputs.dir={tmp_path / 'run'}"])
+    prepares = build_plan(recipe).of_kind("prepare")
+
+    def broken(self, key, shadows=True):
+        raise ValueError("a bug in a scene loader")
+
+    monkeypatch.setattr(SceneLoader, "__call__", broken)
+    assert render_ahead_of(recipe, prepares, {}, workers=1) == (0, 0)  # no traceback from the pass itself

@@ -154,10 +154,10 @@ def render_ahead_of(recipe: Recipe, stages, adapters: dict[str, Any], workers: i
     """Render, scene by scene and in ``workers`` processes, the frames the prepare ``stages`` will read.
 
     The prepare stages then read them from the render cache (:func:`vrkit.render.frames.render_ahead`).
-    A stage whose data cannot be served (no such split, a rig the adapter cannot render) is left
-    out here: it fails in its turn, with its own message. Returns ``(frames, scenes)``.
+    Whatever goes wrong here (a split the data lacks, a rig it cannot render, a scene that does
+    not load) is left to the prepare stage that meets it, which reports it as its own failure,
+    with its stage id and log. Returns ``(frames, scenes)`` rendered.
     """
-    from vrkit.errors import VrkitError
     from vrkit.render.frames import RenderedFrames, render_ahead
 
     sets = []
@@ -171,11 +171,14 @@ def render_ahead_of(recipe: Recipe, stages, adapters: dict[str, Any], workers: i
             if info["split"] not in adapter.splits():
                 continue
             frames = adapter.frames(info["split"], served_rig(adapter, recipe, info["rig"]))
-        except VrkitError:
+        except Exception:  # noqa: BLE001 - see above
             continue
         if isinstance(frames, RenderedFrames):
             sets.append(frames)
-    return render_ahead(sets, workers, progress)
+    try:
+        return render_ahead(sets, workers, progress)
+    except Exception:  # noqa: BLE001 - see above
+        return 0, 0
 
 
 # -- fit ---------------------------------------------------------------------------------------
