@@ -160,13 +160,13 @@ class Renderer:
                 offset += o.mesh.num_faces
                 parts.append((o, np.eye(4), 0, 0))
         # Static labelled objects are traced in the static world; their own BVH (in the world
-        # frame) only counts the pixels they would cover unoccluded, for visibility.
+        # frame) only counts the pixels they would cover unoccluded, for visibility. Built when
+        # first seen: a town holds hundreds of them, and a scene's frames see a few dozen.
+        self._backend = backend
         self._thing_bvh: dict[int, Intersector] = {}
         self._thing_sphere = np.zeros((len(self._things), 4))
         for k, o in enumerate(self._things):
-            m = o.track.matrices[0]
-            wv = o.mesh.vertices @ m[:3, :3].T + m[:3, 3]
-            self._thing_bvh[k] = Intersector(wv, o.mesh.faces, backend)
+            wv = self._thing_vertices(k)
             lo, hi = (wv.min(0), wv.max(0)) if len(wv) else (np.zeros(3), np.zeros(3))
             self._thing_sphere[k] = (*(0.5 * (lo + hi)), np.linalg.norm(hi - lo) / 2 + 1e-3)
         self._thing_index = {o.instance: k for k, o in enumerate(self._things)}
@@ -178,6 +178,18 @@ class Renderer:
         self._ray_cache: dict = {}
 
     # -- set-up ---------------------------------------------------------------------------------
+
+    def _thing_vertices(self, k: int) -> np.ndarray:
+        o = self._things[k]
+        m = o.track.matrices[0]
+        return o.mesh.vertices @ m[:3, :3].T + m[:3, 3]
+
+    def _thing(self, k: int) -> Intersector:
+        """The world-frame BVH of static labelled object ``k``, built on first use."""
+        bvh = self._thing_bvh.get(k)
+        if bvh is None:
+            bvh = self._thing_bvh[k] = Intersector(self._thing_vertices(k), self._things[k].mesh.faces, self._backend)
+        return bvh
 
     def _build_face_table(self, parts, cls_id) -> None:
         normals, colors, uvs, tex, cls, inst, density = [], [], [], [], [], [], []
@@ -399,7 +411,7 @@ class Renderer:
             rest = sel[~own]
             stride = max(1, len(rest) // 1024)
             some = rest[::stride]
-            hit = self._thing_bvh[seen[j]].occluded(_rows(o, some), _rows(d, some))
+            hit = self._thing(seen[j]).occluded(_rows(o, some), _rows(d, some))
             counts[i] = counts.get(i, 0) + int(own.sum()) + stride * int(hit.sum())
 
     def _sun_basis(self, s: np.ndarray) -> np.ndarray:
