@@ -150,3 +150,8 @@ def test_console_script_path_has_no_traceback(tmp_path):
     assert proc.stderr.strip().splitlines() == [f"vrkit: error: {path}: gird: unknown key 'gird'; did you mean 'grid'? "
                                                 "expected one of: name, seed, seeds, data, rigs, grid, model, synthesizers, "
                                                 "experiments, train, trainer, outputs"]
+
+
+def test_jobs_must_be_positive(recipe, capsys):
+    assert main(["run", str(recipe), "--jobs", "0"]) == 2
+    assert capsys.readouterr().err.strip() == "vrkit run: error: --jobs must be at least 1, got 0"

@@ -67,3 +67,18 @@ def test_a_scene_that_fails_is_left_to_its_prepare_stage(tmp_path, monkeypatch):
 
     monkeypatch.setattr(SceneLoader, "__call__", broken)
     assert render_ahead_of(recipe, prepares, {}, workers=1) == (0, 0)  # no traceback from the pass itself
+
+
+def test_default_jobs_follow_the_environment_and_stay_bounded(monkeypatch):
+    import pytest
+
+    from vrkit.errors import ConfigError
+    from vrkit.runner import MAX_DEFAULT_JOBS, default_jobs
+
+    monkeypatch.setenv("VRKIT_JOBS", "3")
+    assert default_jobs() == 3
+    monkeypatch.setenv("VRKIT_JOBS", "many")
+    with pytest.raises(ConfigError, match="VRKIT_JOBS='many': expected a whole number"):
+        default_jobs()
+    monkeypatch.delenv("VRKIT_JOBS")
+    assert 1 <= default_jobs() <= MAX_DEFAULT_JOBS

@@ -47,7 +47,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--out", metavar="DIR", help="output folder (overrides outputs.dir)")
     parser.add_argument("--json", action="store_true", help="with --plan: print the plan as one JSON object")
     parser.add_argument("--schema", action="store_true", help="print the recipe reference (every field) and exit")
-    parser.add_argument("--jobs", type=int, metavar="N", help="processes that render frames (default: $VRKIT_JOBS, else one per CPU)")
+    parser.add_argument("--jobs", type=int, metavar="N", help="processes that render frames (default: $VRKIT_JOBS, else one per CPU, up to 8)")
     return parser
 
 

@@ -98,7 +98,7 @@ def execute(
         stream: where progress goes (default stderr).
         force: ids of stages to redo even when finished.
         jobs: processes that render the prepare stages' frames, scene by scene, before the stages
-            run (default :func:`default_jobs`: ``$VRKIT_JOBS``, else one per CPU); 1 renders here.
+            run (default :func:`default_jobs`: ``$VRKIT_JOBS``, else one per CPU, up to 8); 1 renders here.
 
     Returns:
         a :class:`RunSummary` (``int()`` is the exit status, 0).
@@ -180,8 +180,14 @@ def execute(
 JOBS_ENV = "VRKIT_JOBS"
 
 
+#: The default never starts more render processes than this: each holds its scenes (a few hundred
+#: MB), and a many-core GPU host would otherwise start one per core.
+MAX_DEFAULT_JOBS = 8
+
+
 def default_jobs() -> int:
-    """Processes a run may render in: ``$VRKIT_JOBS``, else the CPUs this process may use."""
+    """Processes a run may render in: ``$VRKIT_JOBS``, else the CPUs this process may use (at most
+    :data:`MAX_DEFAULT_JOBS`)."""
     text = os.environ.get(JOBS_ENV, "").strip()
     if text:
         try:
@@ -189,9 +195,10 @@ def default_jobs() -> int:
         except ValueError:
             raise ConfigError(f"{JOBS_ENV}={text!r}: expected a whole number of processes") from None
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        cpus = len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
-        return max(1, os.cpu_count() or 1)
+        cpus = os.cpu_count() or 1
+    return max(1, min(cpus, MAX_DEFAULT_JOBS))
 
 
 def _render_ahead(recipe: Recipe, todo: Sequence[Stage], adapters: dict[str, Any], progress: Progress, jobs: int) -> None:
