@@ -2,12 +2,13 @@
 #
 #   vrkit run recipes/paper_table1_cvt.yaml     # outputs in runs/paper_table1_cvt
 #
-# Everything as recipes/paper_table1.yaml (recipes/paper_table1_common.yaml: targets, experiments, three seeds, the NVS fraction
-# picked on the validation split) but the model: the compact CVT (plugins/vrkit_cvt: vrkit's small
-# CVT for CPUs, cross-view attention at strides 8 and 16, trained from scratch with pitch_sweep's
-# training settings). The prepared frames, Worldsheet fits and
-# transforms are the same work as LSS's, so running both recipes into one folder
-# (--out runs/paper_table1) renders and fits once.
+# Everything as recipes/paper_table1.yaml (recipes/paper_table1_common.yaml: targets,
+# experiments, three seeds, the NVS fraction picked on the validation split) but the model: the
+# compact CVT (plugins/vrkit_cvt: vrkit's small CVT for CPUs, cross-view attention at strides 8
+# and 16, trained from scratch with pitch_sweep's batch and step count and its own learning rate,
+# chosen on the validation split below). The prepared frames, Worldsheet fits and transforms are
+# the same work as LSS's, so running both recipes into one folder (--out runs/paper_table1)
+# renders and fits once.
 
 include: paper_table1_common.yaml
 name: paper_table1_cvt
@@ -15,3 +16,10 @@ name: paper_table1_cvt
 model:
   name: cvt
   options: {}
+
+train:
+  # Chosen for the compact CVT on the validation split (held-out drives of the training towns),
+  # never on test data: benchmarks/choose_on_val.py --recipe recipes/paper_table1_cvt.yaml, source
+  # model, seed 0, one-cycle. Validation IoU at 700 steps: lr 1e-3 0.171, 3e-3 0.132, 1e-2 0.130;
+  # at lr 1e-3, 1000 steps 0.165. One training takes about 260 s here (LSS: about 110 s).
+  lr: 1.0e-3
