@@ -94,7 +94,8 @@ def execute(
         plan: from :func:`vrkit.recipes.build_plan` (possibly ``select``-ed with ``--only``).
         recipe: the validated recipe the plan was built from.
         out_dir: the run folder: stage outputs under ``stages/``, the report files at the top.
-        quiet: no progress lines (Lightning's bar follows ``trainer.enable_progress_bar``).
+        quiet: no progress lines (Lightning's bar shows on a terminal only, unless
+            ``trainer.enable_progress_bar`` says otherwise).
         stream: where progress goes (default stderr).
         force: ids of stages to redo even when finished.
         jobs: processes that render the prepare stages' frames, scene by scene, before the stages

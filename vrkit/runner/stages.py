@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -428,12 +429,22 @@ def training_setup(ctx: StageContext) -> TrainingSetup:
                         persistent_workers=spec.num_workers > 0, drop_last=len(dataset) > spec.batch_size,
                         generator=generator)
     options = {"logger": False, "enable_checkpointing": False, "enable_model_summary": False,
-               "num_sanity_val_steps": 0, "limit_val_batches": 0, "default_root_dir": str(ctx.out / "lightning")}
+               "num_sanity_val_steps": 0, "limit_val_batches": 0, "default_root_dir": str(ctx.out / "lightning"),
+               # Lightning's bar redraws every step; into a log file that is thousands of lines per
+               # training. The runner's own lines say what runs; trainer.enable_progress_bar overrides.
+               "enable_progress_bar": _interactive()}
     options.update(r.trainer)
     options["max_steps"] = spec.max_steps
     if spec.gradient_clip_val is not None:
         options["gradient_clip_val"] = spec.gradient_clip_val
     return TrainingSetup(model, task, loader, dataset, spec, mode, options)
+
+
+def _interactive() -> bool:
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):  # replaced or closed stderr
+        return False
 
 
 def run_train(ctx: StageContext) -> dict[str, Any]:
