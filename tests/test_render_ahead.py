@@ -83,18 +83,3 @@ def test_default_jobs_follow_the_environment_and_stay_bounded(monkeypatch):
     monkeypatch.delenv("VRKIT_JOBS")
     assert 1 <= default_jobs() <= MAX_DEFAULT_JOBS
 
-
-def test_lightning_bar_only_on_a_terminal(monkeypatch):
-    import io
-    import sys
-
-    from vrkit.runner import stages
-
-    class Terminal(io.StringIO):
-        def isatty(self):
-            return True
-
-    monkeypatch.setattr(sys, "stderr", io.StringIO())
-    assert stages._interactive() is False  # a log file gets no per-step redraws
-    monkeypatch.setattr(sys, "stderr", Terminal())
-    assert stages._interactive() is True

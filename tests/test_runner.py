@@ -431,3 +431,19 @@ def test_a_done_json_written_before_file_records_is_still_trusted(recipe_file, t
     capsys.readouterr()
     summary, _ = run(recipe_file, out, small)
     assert summary["ran"] == ["report"] and "warning" not in capsys.readouterr().err
+
+
+def test_lightning_bar_only_on_a_terminal(monkeypatch):
+    import io
+    import sys
+
+    from vrkit.runner import stages
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    monkeypatch.setattr(sys, "stderr", io.StringIO())
+    assert stages._interactive() is False  # a log file gets no per-step redraws
+    monkeypatch.setattr(sys, "stderr", Terminal())
+    assert stages._interactive() is True
