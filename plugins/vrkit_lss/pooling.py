@@ -34,6 +34,7 @@ from __future__ import annotations
 from collections import OrderedDict
 import dataclasses
 from dataclasses import dataclass
+from typing import Any, Callable
 
 import warnings
 
@@ -411,20 +412,11 @@ class FrustumPooler:
 
     def sample_index(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
         """``(point_index, cell_index)`` for one sample's cameras (``[N, 3, 3]``, ``[N, 4, 4]``)."""
-        K = intrinsics.detach().to("cpu", torch.float64)
-        E = extrinsics.detach().to("cpu", torch.float64)
-        key = self._key(K, E, image_size, device)
-        hit = self._cache.get(key)
-        if hit is not None:
-            self._cache.move_to_end(key)
-            self.hits += 1
-            return hit
-        self.misses += 1
-        point_index, cell_index = self.assign(intrinsics.detach().cpu(), extrinsics.detach().cpu(), image_size)
-        value = (point_index.to(device), cell_index.to(device))
-        self._cache[key] = value
-        if len(self._cache) > self.cache_size:
-            self._cache.popitem(last=False)
+        def build() -> tuple[torch.Tensor, torch.Tensor]:
+            point_index, cell_index = self.assign(intrinsics.detach().cpu(), extrinsics.detach().cpu(), image_size)
+            return point_index.to(device), cell_index.to(device)
+        value, hit = _lru(self._cache, self._sample_key(intrinsics, extrinsics, image_size, device), self.cache_size, build)
+        self._count(hit)
         return value
 
     def assign(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -447,12 +439,21 @@ class FrustumPooler:
         return torch.div(sub_index, m * hw, rounding_mode="floor") * hw + sub_index % hw, cell_index
 
     @staticmethod
-    def _key(K: torch.Tensor, E: torch.Tensor, image_size: tuple[int, int], device: torch.device) -> tuple:
+    def _sample_key(intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], device: torch.device) -> tuple:
+        """One sample's calibration as a cache key: the bytes of its float64 matrices, size and device."""
+        K = intrinsics.detach().to("cpu", torch.float64)
+        E = extrinsics.detach().to("cpu", torch.float64)
         return (K.numpy().tobytes(), E.numpy().tobytes(), tuple(image_size), str(device))
+
+    def _count(self, hit: bool, samples: int = 1) -> None:
+        if hit:
+            self.hits += samples
+        else:
+            self.misses += samples
 
     def plan(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], points_per_sample: int) -> PoolingPlan:
         """The :class:`PoolingPlan` of a batch (cached per batch of calibrations)."""
-        def build() -> PoolingPlan:
+        def build(keys: list[tuple]) -> PoolingPlan:
             src, dst = self.batch_index(intrinsics, extrinsics, image_size, points_per_sample)
             return PoolingPlan.build(src, dst, intrinsics.shape[0] * points_per_sample, intrinsics.shape[0], self._cells, unique_rows=self.spread == 1)
         return self._batch_plan("segment", intrinsics, extrinsics, image_size, build)
@@ -462,51 +463,34 @@ class FrustumPooler:
 
         Built from one plan per calibration (cached like the assignment), so a batch of known
         calibrations in a new order (random flips, shuffled rigs) costs a concatenation."""
-        b, n = intrinsics.shape[:2]
+        n = intrinsics.shape[1]
         hw = feature_size[0] * feature_size[1]
-        points = n * len(self.depths) * hw
 
-        def build() -> SparsePlan:
-            return SparsePlan.concat([self._sample_sparse_plan(intrinsics[i], extrinsics[i], image_size, hw) for i in range(b)], points)
+        def sample_plan(i: int, key: tuple) -> SparsePlan:
+            def build() -> SparsePlan:
+                # Straight from the geometry: the plan holds the assignment, which need not be cached twice.
+                point_index, cell_index = self.assign(intrinsics[i].detach().cpu(), extrinsics[i].detach().cpu(), image_size)
+                return SparsePlan.build(point_index, cell_index, len(self.depths), hw, n * hw, 1, self._cells,
+                                        unique_points=self.spread == 1).to(intrinsics.device)
+            plan, hit = _lru(self._sample_plans, (hw, *key), self.cache_size, build)
+            self._count(hit)
+            return plan
+
+        def build(keys: list[tuple]) -> SparsePlan:
+            return SparsePlan.concat([sample_plan(i, key) for i, key in enumerate(keys)], n * len(self.depths) * hw)
         return self._batch_plan("sparse", intrinsics, extrinsics, image_size, build)
-
-    def _sample_sparse_plan(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], hw: int) -> SparsePlan:
-        K = intrinsics.detach().to("cpu", torch.float64)
-        E = extrinsics.detach().to("cpu", torch.float64)
-        key = (hw, *self._key(K, E, image_size, intrinsics.device))
-        plan = self._sample_plans.get(key)
-        if plan is None:
-            self.misses += 1
-            # Straight from the geometry: the plan holds the assignment, which need not be cached twice.
-            point_index, cell_index = self.assign(intrinsics.detach().cpu(), extrinsics.detach().cpu(), image_size)
-            n = intrinsics.shape[0]
-            plan = SparsePlan.build(point_index, cell_index, len(self.depths), hw, n * hw, 1, self._cells,
-                                    unique_points=self.spread == 1).to(intrinsics.device)
-            self._sample_plans[key] = plan
-            if len(self._sample_plans) > self.cache_size:
-                self._sample_plans.popitem(last=False)
-        else:
-            self.hits += 1
-            self._sample_plans.move_to_end(key)
-        return plan
 
     @property
     def _cells(self) -> int:
         return self.grid.shape[1] * self.grid.shape[2]
 
     def _batch_plan(self, kind: str, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], build):
-        K = intrinsics.detach().to("cpu", torch.float64)
-        E = extrinsics.detach().to("cpu", torch.float64)
-        key = (kind, *(self._key(K[b], E[b], image_size, intrinsics.device) for b in range(K.shape[0])))
-        plan = self._plans.get(key)
-        if plan is not None:
-            self._plans.move_to_end(key)
-            self.hits += K.shape[0]
-            return plan
-        plan = build()
-        self._plans[key] = plan
-        if len(self._plans) > 8:  # batch plans are large; a handful covers a fixed rig and its augmentations' repeats
-            self._plans.popitem(last=False)
+        """A batch's plan, cached by its samples' calibrations; ``build(sample keys)`` makes a missing one."""
+        keys = [self._sample_key(intrinsics[b], extrinsics[b], image_size, intrinsics.device) for b in range(intrinsics.shape[0])]
+        # Batch plans are large; a handful covers a fixed rig and its augmentations' repeats.
+        plan, hit = _lru(self._plans, (kind, *keys), 8, lambda: build(keys))
+        if hit:  # a miss is counted per sample, by the sample caches
+            self._count(True, len(keys))
         return plan
 
     def batch_index(self, intrinsics: torch.Tensor, extrinsics: torch.Tensor, image_size: tuple[int, int], points_per_sample: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -541,3 +525,16 @@ class FrustumPooler:
             plan = self.plan(intrinsics, extrinsics, image_size, n * d * h * w)
             pooled = pillar_sum(features.reshape(-1, c), plan).reshape(b, c, nx, ny)
         return pooled if self.spread == 1 else pooled * (1.0 / self.spread)
+
+
+def _lru(cache: OrderedDict, key: tuple, limit: int, build: Callable[[], Any]) -> tuple[Any, bool]:
+    """``(cache[key], True)``, refreshed as most recently used, or ``(build(), False)`` stored under
+    ``key``, the least recently used entry forgotten beyond ``limit``."""
+    value = cache.get(key)
+    if value is not None:
+        cache.move_to_end(key)
+        return value, True
+    value = cache[key] = build()
+    if len(cache) > limit:
+        cache.popitem(last=False)
+    return value, False
