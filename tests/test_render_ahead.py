@@ -83,3 +83,18 @@ def test_default_jobs_follow_the_environment_and_stay_bounded(monkeypatch):
     monkeypatch.delenv("VRKIT_JOBS")
     assert 1 <= default_jobs() <= MAX_DEFAULT_JOBS
 
+
+
+def test_a_bad_vrkit_jobs_is_refused_before_the_run_folder_exists(tmp_path, monkeypatch):
+    import pytest
+
+    from vrkit.errors import ConfigError
+    from vrkit.recipes import build_plan, load_recipe
+    from vrkit.runner import execute
+
+    out = tmp_path / "run"
+    recipe = load_recipe("recipes/smoke.yaml", [f"outputs.dir={out}"])
+    monkeypatch.setenv("VRKIT_JOBS", "two")
+    with pytest.raises(ConfigError, match="VRKIT_JOBS='two'"):
+        execute(build_plan(recipe), recipe, out, quiet=True)
+    assert not out.exists()

@@ -110,6 +110,7 @@ def execute(
         VrkitError: from a stage (unrenderable rig, empty split, ...), with one line.
     """
     out = Path(out_dir)
+    jobs = default_jobs() if jobs is None else jobs  # a bad $VRKIT_JOBS is refused before anything is written
     _check_run_folder(out)
     store = StageStore(out / STAGES_DIR)
     store.clean_stale()
@@ -152,7 +153,7 @@ def execute(
     ran: list[str] = []
     adapters: dict[str, Any] = {}  # one instance of each data set for the whole run
     t0 = time.perf_counter()
-    _render_ahead(recipe, todo, adapters, progress, default_jobs() if jobs is None else jobs)
+    _render_ahead(recipe, todo, adapters, progress, jobs)
     for stage in todo:
         progress.start(stage.id, stage.kind)
         start = time.perf_counter()
