@@ -153,10 +153,7 @@ class BEVFrameDataset(Dataset):
             K = np.stack([a @ k for a, k in zip(A, K)])
         identity = out_size == in_size and all(np.allclose(a, np.eye(3)) for a in A)
         images = frame.images.float() if identity else warp_images(frame.images.float(), A, out_size)
-        if self.labels is None:
-            bev, visibility = labels_and_visibility(self.grid, boxes)
-        else:
-            bev, visibility = self.labels.labels_and_visibility(self.grid, boxes)
+        bev, visibility = (self.labels or _EVERY_BOX).labels_and_visibility(self.grid, boxes)
         return {
             "images": images,
             "intrinsics": torch.from_numpy(K).float(),
