@@ -130,20 +130,28 @@ def served_rig(adapter, recipe: Recipe, label: str):
 # -- prepare -----------------------------------------------------------------------------------
 
 
+def prepare_frames(ctx: StageContext):
+    """The frames a prepare stage packs: its split of its domain's data, seen by its rig."""
+    r, info = ctx.recipe, ctx.stage.info
+    domain = info.get("domain", "train")
+    adapter = ctx.adapter(domain)
+    split, label = info["split"], info["rig"]
+    if split not in adapter.splits():
+        raise DataError(f"{_data_key(r, domain)} {r.data.adapter_for(domain).name!r} has no split {split!r}; "
+                        f"it offers {list(adapter.splits())}")
+    try:
+        return adapter.frames(split, served_rig(adapter, r, label))
+    except UnsupportedRigError as err:
+        raise UnsupportedRigError(f"cannot prepare rig {label!r} ({ctx.stage.id}): {err}") from None
+
+
 def run_prepare(ctx: StageContext) -> dict[str, Any]:
     r, info = ctx.recipe, ctx.stage.info
     domain = info.get("domain", "train")
-    adapter, where = ctx.adapter(domain), _data_key(r, domain)
-    split, label = info["split"], info["rig"]
-    if split not in adapter.splits():
-        raise DataError(f"{where} {r.data.adapter_for(domain).name!r} has no split {split!r}; it offers {list(adapter.splits())}")
-    try:
-        frames = adapter.frames(split, served_rig(adapter, r, label))
-    except UnsupportedRigError as err:
-        raise UnsupportedRigError(f"cannot prepare rig {label!r} ({ctx.stage.id}): {err}") from None
+    frames = prepare_frames(ctx)
     total = len(frames)
     if total == 0:
-        raise DataError(f"split {split!r} of {where} {r.data.adapter_for(domain).name!r} has no frames")
+        raise DataError(f"split {info['split']!r} of {_data_key(r, domain)} {r.data.adapter_for(domain).name!r} has no frames")
     data = pack_frames((frames[i] for i in range(total)), r.grid, labels=ctx.stage.inputs["labels"],
                        progress=lambda k: ctx.progress(k, total))
     save_prepared(data, ctx.out)
@@ -165,13 +173,8 @@ def render_ahead_of(recipe: Recipe, stages, adapters: dict[str, Any], workers: i
     for stage in stages:
         if stage.kind != "prepare":
             continue
-        info = stage.info
-        ctx = StageContext(recipe, stage, {}, Path(), adapters=adapters)
         try:
-            adapter = ctx.adapter(info.get("domain", "train"))
-            if info["split"] not in adapter.splits():
-                continue
-            frames = adapter.frames(info["split"], served_rig(adapter, recipe, info["rig"]))
+            frames = prepare_frames(StageContext(recipe, stage, {}, Path(), adapters=adapters))
         except Exception:  # noqa: BLE001 - see above
             continue
         if isinstance(frames, RenderedFrames):
