@@ -6,12 +6,13 @@ runner prepares (fewer training scenes than the recipe, which changes no per-ste
 part of the LSS step is timed forward and backward on its own: the graph is cut between the
 parts, and each part's backward is run from the gradient the next part sent back, so the parts
 add up to one step. The same step under Lightning (``trainer.fit``, per-step wall time from a
-callback) shows what the framework adds. With ``--compile`` it also times ``torch.compile`` of
+callback) shows what the framework adds, and the same in float32 against ``trainer.precision:
+auto`` (bf16-mixed where the device has native bfloat16), interleaved. With ``--compile`` it also times ``torch.compile`` of
 the model: the first (compiling) step, the steady step, and whether the compile time is paid
 back within the recipe's step count.
 
 Run: ``.venv/bin/python benchmarks/bench_training_step.py [--recipe recipes/pitch_sweep.yaml]
-[--steps 20] [--compile]``
+[--steps 20] [--rounds 3] [--compile]``
 """
 
 from __future__ import annotations
@@ -63,17 +64,21 @@ def profile_step(setup, batches, steps: int, sync) -> dict[str, list[float]]:
         batch = next(stream)
         t1 = _now(sync)
         images, K, E = batch["images"], batch["intrinsics"], batch["extrinsics"]
-        depth, context = model.lift(images)
+        with _autocast(setup):
+            depth, context = model.lift(images)
         d_in, c_in = depth.detach().requires_grad_(True), context.detach().requires_grad_(True)
         t2 = _now(sync)
-        bev = model.splat(d_in, c_in, K, E, (images.shape[-1], images.shape[-2]))
+        with _autocast(setup):
+            bev = model.splat(d_in, c_in, K, E, (images.shape[-1], images.shape[-2]))
         bev_in = bev.detach().requires_grad_(True)
         t3 = _now(sync)
-        logits = model.bev_encoder(bev_in)
+        with _autocast(setup):
+            logits = model.bev_encoder(bev_in)
         logits_in = logits.detach().requires_grad_(True)
         t4 = _now(sync)
         target, mask = task._targets(batch)
-        loss = task._loss(logits_in, target, mask)
+        with _autocast(setup):
+            loss = task._loss(logits_in, target, mask)
         loss.backward()
         t5 = _now(sync)
         logits.backward(logits_in.grad)
@@ -123,9 +128,11 @@ def timed_steps(setup, batches, steps: int, model=None) -> list[float]:
     out = []
     for _, batch in zip(range(steps), _cycle(batches)):
         t = time.perf_counter()
-        logits = model(batch["images"], batch["intrinsics"], batch["extrinsics"])
-        target, mask = task._targets(batch)
-        task._loss(logits, target, mask).backward()
+        with _autocast(setup):
+            logits = model(batch["images"], batch["intrinsics"], batch["extrinsics"])
+            target, mask = task._targets(batch)
+            loss = task._loss(logits, target, mask)
+        loss.backward()
         opt.step()
         opt.zero_grad(set_to_none=True)
         out.append((time.perf_counter() - t) * 1000)
@@ -140,6 +147,33 @@ def compiled_steps(setup, batches, steps: int) -> tuple[float, list[float]]:
     """(first step seconds, steady-step milliseconds) of the ``torch.compile``-d model: the first step compiles."""
     times = timed_steps(setup, batches, steps, model=torch.compile(setup.model))
     return times[0] / 1000, times[1:]
+
+
+def compare_precisions(ctx, steps: int, rounds: int) -> None:
+    """Lightning steps in float32 and in ``trainer.precision: auto``'s choice, interleaved round by round."""
+    from vrkit.nn.precision import auto_precision
+
+    options = ctx.recipe.trainer
+    auto = auto_precision(options.get("accelerator", "auto"))
+    print(f"\nprecision: auto is {auto} on this machine (native bfloat16: {auto != '32-true'})")
+    if auto == "32-true":
+        return
+    medians: dict[str, list[float]] = {"32-true": [], auto: []}
+    for _ in range(rounds):
+        for precision in medians:
+            setup = training_setup(ctx)  # a fresh model each time: the same work in both
+            setup.trainer_options["precision"] = precision
+            medians[precision].append(statistics.median(lightning_step(setup, steps + 1)[0]))
+    ratios = [f / b for f, b in zip(medians["32-true"], medians[auto])]
+    for precision, ms in medians.items():
+        print(f"  {precision:<11} step {statistics.median(ms):6.1f} ms median of {rounds} rounds [{min(ms):.1f}-{max(ms):.1f}]")
+    print(f"  {auto} is {statistics.median(ratios):.2f}x float32 [{min(ratios):.2f}-{max(ratios):.2f} over the rounds]")
+
+
+def _autocast(setup):
+    """What Lightning's precision plugin wraps a forward in: bfloat16 autocast for ``bf16-mixed``."""
+    mixed = str(setup.trainer_options.get("precision")) == "bf16-mixed"
+    return torch.autocast("cuda" if torch.cuda.is_available() else "cpu", dtype=torch.bfloat16, enabled=mixed)
 
 
 def _cycle(iterable):
@@ -157,6 +191,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--scenes", type=int, default=8, help="training scenes rendered for the benchmark")
     parser.add_argument("--out", default="runs/bench_training_step")
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the float32 / auto precision comparison")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile")
     parser.add_argument("--compile-child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -172,7 +207,8 @@ def main() -> None:
     b, steps = setup.spec.batch_size, recipe.train.max_steps
     size = tuple(setup.dataset[0]["images"].shape[-2:])
     print(f"{args.recipe}: source train stage, batch {b}, images {size[1]}x{size[0]}, {len(setup.dataset)} frames, "
-          f"threads {torch.get_num_threads()}, loader workers {setup.spec.num_workers}")
+          f"threads {torch.get_num_threads()}, loader workers {setup.spec.num_workers}, "
+          f"precision {setup.trainer_options.get('precision')}")
     torch.manual_seed(0)
     parts = profile_step(setup, setup.loader, args.steps + 1, sync)
     total = sum(statistics.median(v) for v in parts.values())
@@ -185,6 +221,7 @@ def main() -> None:
     print(f"\nwhole step (data loading outside): plain loop {_fmt(eager)} ms; under Lightning {_fmt(light)} ms "
           f"({statistics.median(light) / statistics.median(eager):.2f}x the plain loop; fit() of {args.steps + 1} steps took {fit_s:.1f} s)")
     print(f"the recipe's {steps} steps at the Lightning median: {steps * statistics.median(light) / 1000:.0f} s of stepping")
+    compare_precisions(ctx, args.steps, args.rounds)
     if args.compile:
         # In a child process: in this torch build the compiled step can die of a signal, which
         # must be reported, not end the benchmark.

@@ -55,7 +55,11 @@ train:
 trainer:
   accelerator: auto
   devices: 1
-  precision: 32-true
+  # auto (vrkit's value): bf16-mixed where the device computes bfloat16 natively (AMX or AVX512-BF16
+  # CPUs, Ampere+ GPUs), else 32-true. On this project's two-core CPU a pitch_sweep step takes
+  # 0.08 s against 0.15 s, with the same IoUs within seed noise (docs/paper_reproduction.md).
+  # View-synthesizer fits keep float32. --set trainer.precision=32-true for the float32 numbers.
+  precision: auto
 
 outputs:
   plots: true

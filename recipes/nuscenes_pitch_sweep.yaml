@@ -77,7 +77,7 @@ experiments:
 trainer:
   accelerator: auto
   devices: 1
-  precision: 32-true
+  precision: auto              # as recipes/base.yaml: bf16-mixed where the device has native bfloat16
 
 outputs:
   plots: true

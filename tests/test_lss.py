@@ -205,6 +205,13 @@ def test_sparse_pooling_with_no_point_on_the_grid_and_in_half_precision():
     half = pooler.pool(depth.detach().bfloat16(), context.detach().bfloat16(), K[None, None].float(), E[None, None].float(), (64, 32))
     assert half.dtype == torch.bfloat16 and full.abs().sum() > 0
     torch.testing.assert_close(half.float(), full, rtol=2e-2, atol=2e-2)
+    # under autocast (Lightning's bf16-mixed), which would cast the sparse products themselves
+    d, c = depth.detach().clone().requires_grad_(True), context.detach().clone().requires_grad_(True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        mixed = pooler.pool(d, c, K[None, None].float(), E[None, None].float(), (64, 32))
+    mixed.float().sum().backward()
+    assert mixed.dtype == torch.float32 and d.grad.abs().sum() > 0 and c.grad.abs().sum() > 0
+    torch.testing.assert_close(mixed, full)
 
 
 def test_a_batch_sparse_plan_is_its_samples_plans_concatenated():

@@ -436,7 +436,7 @@ def test_a_recipe_or_rig_file_that_is_not_utf8_is_one_line(tmp_path):
 
 @pytest.mark.parametrize("setting, message", [
     ("trainer.accelerator=gpus", "trainer.accelerator: expected one of auto, cpu, gpu, cuda, mps, tpu, xla, hpu, got 'gpus'"),
-    ("trainer.precision=33", "trainer.precision: expected one of 64-true, 32-true, 16-true, 16-mixed, bf16-true, bf16-mixed (Lightning's names), got 33"),
+    ("trainer.precision=33", "trainer.precision: expected auto or one of 64-true, 32-true, 16-true, 16-mixed, bf16-true, bf16-mixed (Lightning's names), got 33"),
     ("trainer.devices=0", "trainer.devices: expected 'auto', a count >= 1 (or -1 for all), or device indices like [0, 1], got 0"),
     ("trainer.devices=two", "got 'two'"),
 ])

@@ -348,7 +348,8 @@ def sparse_splat(depth: torch.Tensor, context: torch.Tensor, plan: SparsePlan, s
     """
     dtype = torch.promote_types(depth.dtype, context.dtype)
     work = torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
-    out = _SparseSplat.apply(depth.to(work), context.to(work).contiguous(), plan, float(scale))
+    with torch.autocast(depth.device.type, enabled=False):  # autocast would cast the sparse products back to half
+        out = _SparseSplat.apply(depth.to(work), context.to(work).contiguous(), plan, float(scale))
     return out.to(dtype)
 
 

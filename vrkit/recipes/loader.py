@@ -30,6 +30,7 @@ import yaml
 from vrkit.cache import file_sha256
 from vrkit.data.bev import BEVGrid
 from vrkit.errors import ConfigError, PluginError, VrkitError
+from vrkit.nn.precision import resolve_precision
 from vrkit.recipes.recipe import SOURCE, Checkpoint, DataSpec, EvalDataSpec, Experiment, OutputsSpec, PluginRef, Recipe, TrainSpec
 from vrkit.recipes.schema import RECIPE, ROTATION_DELTAS, TRAIN, Context, closest, format_path
 
@@ -360,6 +361,7 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
     experiments, skipped = _evaluation_only(cfg, experiments, checkpoint, ctx)
     _check_steps(cfg, experiments, checkpoint, ctx)
     _check_trainer(cfg["trainer"], ctx)
+    trainer, fit_trainer = resolve_precision(cfg["trainer"])
     outputs = OutputsSpec(dir=Path(cfg["outputs"]["dir"]), **{k: v for k, v in cfg["outputs"].items() if k != "dir"})
     seeds = _seeds(cfg, ctx)
     return Recipe(
@@ -374,7 +376,8 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
         synthesizers=synths,
         experiments=tuple(experiments),
         train=train,
-        trainer=dict(cfg["trainer"]),
+        trainer=trainer,
+        fit_trainer=fit_trainer,
         outputs=outputs,
         checkpoint=checkpoint,
         min_visibility=float(cfg["grid"]["min_visibility"]),
@@ -710,7 +713,7 @@ _OWNED_BY_TRAIN = {"max_steps": "train.max_steps", "gradient_clip_val": "train.g
 
 
 _ACCELERATORS = ("auto", "cpu", "gpu", "cuda", "mps", "tpu", "xla", "hpu")
-_PRECISIONS = ("64-true", "32-true", "16-true", "16-mixed", "bf16-true", "bf16-mixed", "transformer-engine",
+_PRECISIONS = ("auto", "64-true", "32-true", "16-true", "16-mixed", "bf16-true", "bf16-mixed", "transformer-engine",
                "transformer-engine-float16", "64", "32", "16", "bf16")
 
 
@@ -721,7 +724,7 @@ def _check_trainer_values(trainer: dict, ctx: Context) -> None:
         raise ctx.error(("trainer", "accelerator"), f"expected one of {', '.join(_ACCELERATORS)}, got {acc!r}")
     prec = trainer.get("precision")
     if prec is not None and str(prec) not in _PRECISIONS:
-        raise ctx.error(("trainer", "precision"), f"expected one of {', '.join(_PRECISIONS[:6])} (Lightning's names), got {prec!r}")
+        raise ctx.error(("trainer", "precision"), f"expected auto or one of {', '.join(_PRECISIONS[1:7])} (Lightning's names), got {prec!r}")
     dev = trainer.get("devices")
     if dev is None or dev == "auto":
         return

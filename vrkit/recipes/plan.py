@@ -179,8 +179,8 @@ _NOT_RESULTS = {
 }
 
 
-def _trainer(recipe: Recipe) -> dict[str, Any]:
-    return {k: v for k, v in recipe.trainer.items() if k not in _NOT_RESULTS["trainer"]}
+def _trainer(options: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in options.items() if k not in _NOT_RESULTS["trainer"]}
 
 
 def _deps_text(deps: Sequence[str]) -> str:
@@ -287,7 +287,7 @@ class _Builder:
             f"fit/{synth}{self.tag}",
             "fit",
             (self.prepare(SOURCE, "train"),),
-            {"synthesizer": ref, "seed": self.seed, "trainer": _trainer(r)},
+            {"synthesizer": ref, "seed": self.seed, "trainer": _trainer(r.fit_trainer)},
             {"synthesizer": synth, "seed": self.seed},
         )
 
@@ -314,7 +314,7 @@ class _Builder:
         r = self.recipe
         spec = exp.train or r.train
         train = {k: v for k, v in spec.to_dict().items() if k not in _NOT_RESULTS["train"]}
-        inputs = {"model": r.model, "grid": r.grid, "train": train, "trainer": _trainer(r), "seed": self.seed,
+        inputs = {"model": r.model, "grid": r.grid, "train": train, "trainer": _trainer(r.trainer), "seed": self.seed,
                   "min_visibility": r.min_visibility, **mode}
         if r.checkpoint is not None:  # by content: a moved file is the same model, an overwritten one is not
             inputs["checkpoint"] = r.checkpoint.sha256

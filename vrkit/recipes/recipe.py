@@ -197,7 +197,8 @@ class Recipe:
 
     ``source_rig`` and ``targets`` are :class:`vrkit.rig.RigSpec` values (targets carry their
     ``deltas`` and are named uniquely); ``trainer`` is the plain mapping handed to
-    ``lightning.Trainer``. :meth:`to_dict` is the fully resolved configuration (includes merged,
+    ``lightning.Trainer`` for BEV training, ``precision: auto`` resolved for this machine
+    (:mod:`vrkit.training.precision`); ``fit_trainer`` is the one view-synthesizer fits get. :meth:`to_dict` is the fully resolved configuration (includes merged,
     ``--set`` applied, defaults filled, relative paths made absolute), in recipe units.
     """
 
@@ -223,10 +224,13 @@ class Recipe:
     config: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
     #: Every trained model, Worldsheet fit and transform runs once per seed; ``seed`` is the first.
     seeds: tuple[int, ...] = ()
+    fit_trainer: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         if not self.seeds:
             object.__setattr__(self, "seeds", (self.seed,))
+        if self.fit_trainer is None:
+            object.__setattr__(self, "fit_trainer", dict(self.trainer))
 
     def to_dict(self) -> dict[str, Any]:
         return copy.deepcopy(self.config)

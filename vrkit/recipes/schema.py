@@ -622,7 +622,9 @@ RECIPE = Section(
             MapOf(AnyValue()),
             {},
             "keyword arguments passed unchanged to lightning.Trainer (accelerator, devices, strategy, "
-            "num_nodes, precision, ...); max_steps belongs to train",
+            "num_nodes, precision, ...); max_steps belongs to train. precision: auto (vrkit's) trains BEV models "
+            "in bf16-mixed where the device computes bfloat16 natively (AMX / AVX512-BF16 CPUs, Ampere+ GPUs), "
+            "else 32-true; view-synthesizer fits then keep float32",
         ),
         "outputs": Field(
             Section(

@@ -206,7 +206,7 @@ def run_fit(ctx: StageContext) -> dict[str, Any]:
     # Initialisation and batch order follow the stage's seed, whatever ran before in this process.
     L.seed_everything(ctx.seed, workers=True, verbose=False)
     synth = ref.create()
-    synth.fit(frames, trainer=dict(ctx.recipe.trainer))
+    synth.fit(frames, trainer=dict(ctx.recipe.fit_trainer))
     torch.save(synth.state_dict(), ctx.out / SYNTH_FILE)
     return {"frames": len(frames)}
 
