@@ -6,9 +6,10 @@
 # CPU-sized for a two-core machine (base.yaml: one front camera at 176x96, 320 training frames
 # from 40 scenes and 96 test frames per rig from other towns). Five models of 700 steps of 8
 # frames each: the source model, extrinsic augmentation, one multi-rig NVS model (homography) and
-# oracles on two targets. LSS takes about 0.14 s per step here (extrinsic augmentation 0.2 s: it
-# re-rasterises rotated boxes and plans the pooling of every new calibration), five trainings
-# about 9 minutes, and rendering under a minute in two processes: about 11 minutes in all. The
+# oracles on two targets. In bf16-mixed (base.yaml's precision: auto, on a CPU with native
+# bfloat16) LSS takes about 0.09 s per step here (extrinsic augmentation 0.14 s: it re-rasterises
+# rotated boxes and plans the pooling of every new calibration), five trainings about 6 minutes,
+# and rendering under a minute in two processes: about 8 minutes in all (float32: about 11). The
 # oracles of the other targets are one --set away:
 #   --set 'experiments[4].targets=all'
 # Paper scale on GPUs: recipes/paper/pitch_sweep.yaml, or here e.g. --set train.max_steps=5000
