@@ -351,6 +351,19 @@ def test_invalid_yaml_and_missing_sections(tmp_path):
     assert err.file.endswith("absent.yaml") and "cannot read" in str(err)
 
 
+def test_a_key_given_twice_is_refused_not_silently_overwritten(tmp_path):
+    # PyYAML would keep the second lr; the user meant one of them.
+    err = error_of(write(tmp_path, "twice.yaml", BASE + "train:\n  lr: 1.0e-3\n  batch_size: 4\n  lr: 3.0e-3\n"))
+    line = BASE.count("\n") + 4
+    assert str(err) == f"{err.file}: invalid YAML at line {line}, column 3: duplicate key 'lr' (first given at line {line - 2})"
+    assert err.file.endswith("twice.yaml")
+    err = error_of(write(tmp_path, "r.yaml", BASE), ["train={lr: 1, lr: 2}"])
+    assert "cannot parse the value '{lr: 1, lr: 2}': duplicate key 'lr'" in str(err)
+    # the same key in different mappings, and YAML's own merge key overriding, stay fine
+    merged, _ = read_recipe(write(tmp_path, "merge.yaml", "x: &d {lr: 0.1, batch_size: 2}\ntrain: {<<: *d, lr: 0.2}\n"))
+    assert merged["train"] == {"lr": 0.2, "batch_size": 2} and merged["x"] == {"lr": 0.1, "batch_size": 2}
+
+
 def test_a_plugin_that_fails_to_import_fails_validation_with_its_cause(tmp_path):
     broken = EntryPoint("broken", "vrkit_no_such_module_xyz:Model", "vrkit.bev_models")
     err = error_of(write(tmp_path, "r.yaml", BASE), ["model.name=broken"], make_registry([broken]))

@@ -747,9 +747,9 @@ def _read_mapping(path: Path) -> Any:
         raise ConfigError(f"cannot read the splits file: {err.strerror or err}", file=str(path)) from None
     try:
         if path.suffix in (".yaml", ".yml"):
-            import yaml
+            from vrkit._yaml import load_yaml
 
-            return yaml.safe_load(text)
+            return load_yaml(text)
         return json.loads(text)
     except ValueError as err:
         raise ConfigError(f"malformed splits file: {err}", file=str(path)) from None

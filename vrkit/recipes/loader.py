@@ -27,6 +27,7 @@ from typing import Any, Mapping, Sequence
 
 import yaml
 
+from vrkit._yaml import load_yaml
 from vrkit.cache import file_sha256
 from vrkit.data.bev import BEVGrid
 from vrkit.errors import ConfigError, PluginError, VrkitError
@@ -120,7 +121,7 @@ def _read_yaml(path: Path, parent: tuple[Path, ...]) -> dict:
             raise ConfigError(f"cannot read included file {str(path)!r}: {err.strerror}", file=where, key="include") from err
         raise ConfigError(f"cannot read the recipe: {err.strerror}", file=str(path)) from err
     try:
-        data = yaml.safe_load(text)
+        data = load_yaml(text)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
@@ -250,7 +251,7 @@ def parse_override(text: str) -> tuple[tuple, Any]:
         path.append(m.group(1))
         path.extend(int(i) for i in _INDEX.findall(m.group(2)))
     try:
-        value = yaml.safe_load(value_text) if value_text.strip() else None
+        value = load_yaml(value_text) if value_text.strip() else None
     except yaml.YAMLError as err:
         problem = getattr(err, "problem", None) or "not valid YAML"
         raise ConfigError(f"cannot parse the value {value_text!r}: {problem}", file=OVERRIDE_FILE, key=key) from err

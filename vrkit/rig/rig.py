@@ -12,6 +12,7 @@ import numpy as np
 import torch
 import yaml
 
+from vrkit._yaml import load_yaml
 from vrkit.cache import atomic_write_text
 from vrkit.errors import ConfigError, RigError
 from vrkit.rig import _parse
@@ -251,7 +252,7 @@ class RigSpec:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "RigSpec":
-        """Read a rig YAML file (``yaml.safe_load``)."""
+        """Read a rig YAML file (``yaml.safe_load``; a key given twice in one mapping is refused)."""
         path = Path(path)
         try:
             text = path.read_text(encoding="utf-8")
@@ -261,7 +262,7 @@ class RigSpec:
         except OSError as err:
             raise ConfigError(f"cannot read rig file: {err.strerror or err}", file=str(path)) from None
         try:
-            data = yaml.safe_load(text)
+            data = load_yaml(text)
         except yaml.YAMLError as err:
             mark = getattr(err, "problem_mark", None)
             where = f" at line {mark.line + 1}" if mark is not None else ""
