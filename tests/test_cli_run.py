@@ -106,7 +106,9 @@ def test_schema_reference_and_missing_recipe(capsys):
 
 BAD = [
     # (appended recipe text, --set overrides, expected key path, message fragment)
-    ("train: {max_step: 5}", [], "train.max_step", "did you mean 'max_steps'?"),
+    ("outputs: {plot: true}", [], "outputs.plot", "did you mean 'plots'?"),
+    ("", ["train.max_step=5"], "train.max_step", "did you mean 'max_steps'?"),
+    ("train: {lr: 0.1}", [], "train", "given twice in one mapping (lines 10 and 11)"),
     ("", ["train.batch_size=-1"], "train.batch_size", "expected an integer >= 1"),
     ("", ["train.lr=fast"], "train.lr", "expected a number > 0"),
     ("", ["experiments[1]={kind: nvs, synthesizer: h, fractions: [0]}"], "experiments[1].fractions[0]", "(0, 1]"),

@@ -291,7 +291,7 @@ ERRORS = [
     ("train: {batch_size: 0}", (), "r.yaml", "train.batch_size", "expected an integer >= 1, got 0"),
     ("train: {augment: 3}", (), "r.yaml", "train.augment", "expected true or false"),
     ("train: {schedule: cosin}", (), "r.yaml", "train.schedule", "did you mean 'cosine'?"),
-    ("grid: {resolution: 0.3}", (), "r.yaml", "grid.x", "whole number"),
+    ("", ("grid.resolution=0.3",), "r.yaml", "grid.x", "whole number"),  # the file set x, which no longer fits
     ("trainer: {devics: 2}", (), "r.yaml", "trainer.devics", "did you mean 'devices'?"),
     ("trainer: {max_steps: 2}", (), "r.yaml", "trainer.max_steps", "set train.max_steps instead"),
     ("trainer: {gradient_clip_val: 5}", (), "r.yaml", "trainer.gradient_clip_val", "set train.gradient_clip_val instead"),
@@ -355,10 +355,12 @@ def test_a_key_given_twice_is_refused_not_silently_overwritten(tmp_path):
     # PyYAML would keep the second lr; the user meant one of them.
     err = error_of(write(tmp_path, "twice.yaml", BASE + "train:\n  lr: 1.0e-3\n  batch_size: 4\n  lr: 3.0e-3\n"))
     line = BASE.count("\n") + 4
-    assert str(err) == f"{err.file}: invalid YAML at line {line}, column 3: duplicate key 'lr' (first given at line {line - 2})"
-    assert err.file.endswith("twice.yaml")
+    assert str(err) == f"{err.file}: train.lr: given twice in one mapping (lines {line - 2} and {line}); YAML would keep the last silently"
+    assert err.file.endswith("twice.yaml") and err.key == "train.lr"
+    err = error_of(write(tmp_path, "list.yaml", BASE.replace("experiments: [{kind: source}, {kind: oracle}]", "experiments: [{kind: source}, {kind: oracle, kind: nvs}]")))
+    assert err.key == "experiments[1].kind"
     err = error_of(write(tmp_path, "r.yaml", BASE), ["train={lr: 1, lr: 2}"])
-    assert "cannot parse the value '{lr: 1, lr: 2}': duplicate key 'lr'" in str(err)
+    assert str(err) == "--set: train: the value '{lr: 1, lr: 2}' gives 'lr' twice"
     # the same key in different mappings, and YAML's own merge key overriding, stay fine
     merged, _ = read_recipe(write(tmp_path, "merge.yaml", "x: &d {lr: 0.1, batch_size: 2}\ntrain: {<<: *d, lr: 0.2}\n"))
     assert merged["train"] == {"lr": 0.2, "batch_size": 2} and merged["x"] == {"lr": 0.1, "batch_size": 2}

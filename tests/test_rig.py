@@ -328,8 +328,8 @@ def test_yaml_syntax_error_and_missing_file(tmp_path):
         RigSpec.load(tmp_path / "broken.yaml")
     with pytest.raises(ConfigError, match="cannot read rig file"):
         RigSpec.load(tmp_path / "nope.yaml")
-    (tmp_path / "twice.yaml").write_text("name: a\nname: b\n")
-    with pytest.raises(ConfigError, match=r"twice.yaml: invalid YAML at line 2: duplicate key 'name' \(first given at line 1\)"):
+    (tmp_path / "twice.yaml").write_text("name: a\ncameras:\n  - {name: c, fx: 1, fx: 2}\n")
+    with pytest.raises(ConfigError, match=r"twice.yaml: cameras\[0\].fx: given twice in one mapping \(lines 3 and 3\)"):
         RigSpec.load(tmp_path / "twice.yaml")
 
 

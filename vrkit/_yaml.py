@@ -1,7 +1,8 @@
 """YAML as vrkit reads it: ``yaml.safe_load`` that refuses a key given twice in one mapping.
 
 PyYAML keeps the last of two equal keys without a word, so a recipe that sets ``lr`` twice in one
-``train:`` block silently trains with the second. vrkit refuses it instead, with both lines.
+``train:`` block silently trains with the second. vrkit refuses it instead, naming the key path
+and both lines.
 """
 
 from __future__ import annotations
@@ -9,28 +10,45 @@ from __future__ import annotations
 from typing import Any
 
 import yaml
-from yaml.constructor import ConstructorError
+
+_MERGE = "tag:yaml.org,2002:merge"
 
 
-class _StrictLoader(yaml.SafeLoader):
-    def construct_mapping(self, node, deep=False):
-        if isinstance(node, yaml.MappingNode):
-            seen: dict[Any, yaml.Node] = {}
-            for key_node, _ in node.value:
-                if key_node.tag == "tag:yaml.org,2002:merge":
-                    continue  # a merge (<<) is YAML's own way to override keys: allowed
-                key = self.construct_object(key_node, deep=True)
-                try:
-                    first = seen.get(key)
-                except TypeError:  # an unhashable key: the base class reports it
-                    continue
-                if first is not None:
-                    raise ConstructorError(None, None, f"duplicate key {key!r} (first given at line {first.start_mark.line + 1})",
-                                           key_node.start_mark)
-                seen[key] = key_node
-        return super().construct_mapping(node, deep=deep)
+class DuplicateKeyError(ValueError):
+    """A key given twice in one mapping: ``path`` (keys and list indices) and both 1-based lines."""
+
+    def __init__(self, path: tuple, first_line: int, second_line: int):
+        self.path, self.first_line, self.second_line = path, first_line, second_line
+        super().__init__(self.reason)
+
+    @property
+    def reason(self) -> str:
+        return f"given twice in one mapping (lines {self.first_line} and {self.second_line}); YAML would keep the last silently"
 
 
 def load_yaml(text: str) -> Any:
-    """``yaml.safe_load(text)``, but a key repeated within one mapping is a ``yaml.YAMLError``."""
-    return yaml.load(text, Loader=_StrictLoader)
+    """``yaml.safe_load(text)``; a key repeated within one mapping raises :class:`DuplicateKeyError`.
+
+    Syntax errors are ``yaml.YAMLError`` as before. YAML's merge key (``<<: *defaults``) may still
+    be overridden by the mapping's own keys: that is what it is for.
+    """
+    data = yaml.safe_load(text)
+    if text.strip():
+        _check(yaml.compose(text, Loader=yaml.SafeLoader), ())
+    return data
+
+
+def _check(node: yaml.Node | None, path: tuple) -> None:
+    if isinstance(node, yaml.MappingNode):
+        seen: dict[tuple[str, str], yaml.Node] = {}
+        for key_node, value_node in node.value:
+            if key_node.tag == _MERGE or not isinstance(key_node, yaml.ScalarNode):
+                continue
+            key = (key_node.tag, key_node.value)
+            if key in seen:
+                raise DuplicateKeyError((*path, key_node.value), seen[key].start_mark.line + 1, key_node.start_mark.line + 1)
+            seen[key] = key_node
+            _check(value_node, (*path, key_node.value))
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            _check(item, (*path, i))

@@ -745,12 +745,14 @@ def _read_mapping(path: Path) -> Any:
         text = path.read_text()
     except OSError as err:
         raise ConfigError(f"cannot read the splits file: {err.strerror or err}", file=str(path)) from None
+    from vrkit._yaml import DuplicateKeyError, load_yaml
+
     try:
         if path.suffix in (".yaml", ".yml"):
-            from vrkit._yaml import load_yaml
-
             return load_yaml(text)
         return json.loads(text)
+    except DuplicateKeyError as err:
+        raise ConfigError(err.reason, file=str(path), key=".".join(map(str, err.path))) from None
     except ValueError as err:
         raise ConfigError(f"malformed splits file: {err}", file=str(path)) from None
     except Exception as err:  # yaml.YAMLError

@@ -27,7 +27,7 @@ from typing import Any, Mapping, Sequence
 
 import yaml
 
-from vrkit._yaml import load_yaml
+from vrkit._yaml import DuplicateKeyError, load_yaml
 from vrkit.cache import file_sha256
 from vrkit.data.bev import BEVGrid
 from vrkit.errors import ConfigError, PluginError, VrkitError
@@ -122,6 +122,8 @@ def _read_yaml(path: Path, parent: tuple[Path, ...]) -> dict:
         raise ConfigError(f"cannot read the recipe: {err.strerror}", file=str(path)) from err
     try:
         data = load_yaml(text)
+    except DuplicateKeyError as err:
+        raise ConfigError(err.reason, file=str(path), key=format_path(err.path)) from None
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
@@ -252,6 +254,8 @@ def parse_override(text: str) -> tuple[tuple, Any]:
         path.extend(int(i) for i in _INDEX.findall(m.group(2)))
     try:
         value = load_yaml(value_text) if value_text.strip() else None
+    except DuplicateKeyError as err:
+        raise ConfigError(f"the value {value_text!r} gives {format_path(err.path)!r} twice", file=OVERRIDE_FILE, key=key) from None
     except yaml.YAMLError as err:
         problem = getattr(err, "problem", None) or "not valid YAML"
         raise ConfigError(f"cannot parse the value {value_text!r}: {problem}", file=OVERRIDE_FILE, key=key) from err

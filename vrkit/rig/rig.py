@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from dataclasses import dataclass, field
@@ -12,7 +13,7 @@ import numpy as np
 import torch
 import yaml
 
-from vrkit._yaml import load_yaml
+from vrkit._yaml import DuplicateKeyError, load_yaml
 from vrkit.cache import atomic_write_text
 from vrkit.errors import ConfigError, RigError
 from vrkit.rig import _parse
@@ -263,6 +264,8 @@ class RigSpec:
             raise ConfigError(f"cannot read rig file: {err.strerror or err}", file=str(path)) from None
         try:
             data = load_yaml(text)
+        except DuplicateKeyError as err:
+            raise ConfigError(err.reason, file=str(path), key=functools.reduce(_parse.join, err.path, None)) from None
         except yaml.YAMLError as err:
             mark = getattr(err, "problem_mark", None)
             where = f" at line {mark.line + 1}" if mark is not None else ""
