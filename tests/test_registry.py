@@ -493,10 +493,23 @@ def test_a_third_party_lss_leaves_the_shipped_recipes_working(tmp_path, capsys):
     assert reg.get("bev_models", "acme-vr:lss").__name__ == "LazyModel"
 
 
-def test_check_keeps_lightnings_banners_quiet(capfd):
+@pytest.mark.parametrize("all_warnings", [True, False])  # plugins --check, and the runner's trainings
+def test_lightnings_banners_and_harmless_warnings_are_kept_quiet(capfd, all_warnings):
+    import logging
+    import warnings
+
     import lightning as L
 
-    with plugins_cli._quiet_lightning():
-        L.Trainer(accelerator="cpu", devices=1, logger=False, enable_checkpointing=False, enable_progress_bar=False)
+    from vrkit.training.quiet import quiet_lightning
+
+    level = logging.getLogger("lightning.pytorch").level
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with quiet_lightning(all_warnings=all_warnings):
+            L.Trainer(accelerator="cpu", devices=1, logger=False, enable_checkpointing=False, enable_progress_bar=False)
+            warnings.warn("You defined a `validation_step` but have no `val_dataloader`. Skipping val loop.")
+            warnings.warn("a warning about the user's data")
     out, err = capfd.readouterr()
     assert "GPU available" not in out + err and "Tip" not in out + err
+    assert [str(w.message) for w in caught] == ([] if all_warnings else ["a warning about the user's data"])
+    assert logging.getLogger("lightning.pytorch").level == level  # restored

@@ -37,7 +37,9 @@ def run(args: argparse.Namespace, registry: Registry | None = None) -> int:
     infos = _selected(registry.entries(args.kind), args.check, registry)
     results: dict[tuple[str, str, str], tuple[str, str]] = {}
     if args.check:
-        with _quiet_lightning():
+        from vrkit.training.quiet import quiet_lightning
+
+        with quiet_lightning(all_warnings=True):  # banners and warnings are noise in a check listing
             for info in infos:
                 results[(info.kind, info.name, info.distribution)] = _check(registry, info)
         keep = {(i.kind, i.name, i.distribution) for i in infos}
@@ -68,36 +70,6 @@ def _selected(infos: list[PluginInfo], check: Any, registry: Registry) -> list[P
         known = sorted({f"{i.kind}:{i.name}" for i in infos})
         raise ConfigError(f"no installed plugin {check!r}; expected NAME or KIND:NAME, one of {', '.join(known)}", key="--check")
     return chosen
-
-
-class _quiet_lightning:
-    """Lightning's banners ("GPU available: ...") and warnings are noise in a check listing."""
-
-    def __enter__(self):
-        import logging
-        import warnings
-
-        self._warnings = warnings.catch_warnings()
-        self._warnings.__enter__()
-        warnings.simplefilter("ignore")
-        try:  # Lightning sets its loggers' levels when first imported: import it before quieting them
-            import lightning.pytorch  # noqa: F401
-        except ImportError:
-            pass
-        self._levels = {}
-        for name in ("lightning", "lightning.pytorch", "lightning.fabric", "pytorch_lightning"):
-            logger = logging.getLogger(name)
-            self._levels[name] = logger.level
-            logger.setLevel(logging.ERROR)
-        return self
-
-    def __exit__(self, *exc):
-        import logging
-
-        for name, level in self._levels.items():
-            logging.getLogger(name).setLevel(level)
-        self._warnings.__exit__(*exc)
-        return False
 
 
 def _row(info: PluginInfo) -> dict[str, Any]:

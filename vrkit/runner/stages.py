@@ -203,10 +203,13 @@ def run_fit(ctx: StageContext) -> dict[str, Any]:
         raise DataError(f"synthesizer {name!r} needs fitting but the source training split has no frames")
     import lightning as L
 
+    from vrkit.training.quiet import quiet_lightning
+
     # Initialisation and batch order follow the stage's seed, whatever ran before in this process.
     L.seed_everything(ctx.seed, workers=True, verbose=False)
     synth = ref.create()
-    synth.fit(frames, trainer=dict(ctx.recipe.fit_trainer))
+    with quiet_lightning():
+        synth.fit(frames, trainer=dict(ctx.recipe.fit_trainer))
     torch.save(synth.state_dict(), ctx.out / SYNTH_FILE)
     return {"frames": len(frames)}
 
@@ -453,6 +456,8 @@ def _interactive() -> bool:
 def run_train(ctx: StageContext) -> dict[str, Any]:
     import lightning as L
 
+    from vrkit.training.quiet import quiet_lightning
+
     r = ctx.recipe
     L.seed_everything(ctx.seed, workers=True, verbose=False)
     spec, _ = _train_spec(ctx)
@@ -462,10 +467,11 @@ def run_train(ctx: StageContext) -> dict[str, Any]:
         return {"steps": 0, "frames": 0, "seconds": 0.0, "samples_per_s": None, "final_loss": None, "mode": mode,
                 "checkpoint": str(r.checkpoint.path) if r.checkpoint else None}
     setup = training_setup(ctx)
-    trainer = L.Trainer(**setup.trainer_options)
-    start = time.perf_counter()
-    trainer.fit(setup.task, train_dataloaders=setup.loader)
-    seconds = time.perf_counter() - start
+    with quiet_lightning():
+        trainer = L.Trainer(**setup.trainer_options)
+        start = time.perf_counter()
+        trainer.fit(setup.task, train_dataloaders=setup.loader)
+        seconds = time.perf_counter() - start
     if trainer.global_step < spec.max_steps and trainer.interrupted:
         raise KeyboardInterrupt
     _save_model(ctx, setup.model)
