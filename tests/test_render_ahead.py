@@ -27,11 +27,11 @@ def test_each_scene_is_loaded_once_for_every_rig_that_sees_it(tmp_path, monkeypa
         return load(self, key, shadows)
 
     monkeypatch.setattr(SceneLoader, "__call__", counting)
-    assert render_ahead(sets, workers=1) == (8, 2)  # 2 rigs x 2 scenes x 2 frames, in 2 scene jobs
+    assert render_ahead(sets, workers=1) == (8, 2, 1)  # 2 rigs x 2 scenes x 2 frames, in 2 scene jobs
     assert all(not f.missing() for f in sets)
     # scene by scene: the loader is asked for scene A four times, then scene B four times
     assert len(loads) == 8 and loads[:4] == [loads[0]] * 4 and loads[4:] == [loads[4]] * 4 and loads[0] != loads[4]
-    assert render_ahead(sets, workers=1) == (0, 0)  # everything cached: nothing to do
+    assert render_ahead(sets, workers=1) == (0, 0, 1)  # everything cached: nothing to do
 
 
 def test_worker_processes_render_the_same_frames(tmp_path, monkeypatch):
@@ -43,7 +43,7 @@ def test_worker_processes_render_the_same_frames(tmp_path, monkeypatch):
     assert len(frames.missing()) == 4
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        assert render_ahead([frames], workers=2) == (4, 2)
+        assert render_ahead([frames], workers=2) == (4, 2, 2)
     fallbacks = [w for w in caught if "render worker" in str(w.message)]
     assert not fallbacks, fallbacks[0].message  # the workers rendered, not this process
     assert not frames.missing()
@@ -52,6 +52,15 @@ def test_worker_processes_render_the_same_frames(tmp_path, monkeypatch):
         assert got.keys() == want.keys()
         for name in want:
             np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+
+
+def test_a_loader_that_cannot_travel_renders_here_and_says_so(tmp_path, monkeypatch):
+    world = _world(tmp_path, monkeypatch)
+    frames = world.frames("test", world.source_rig())
+    load = frames.loader._load
+    frames.loader._load = lambda key: load(key)  # a lambda cannot be pickled into a worker process
+    assert render_ahead([frames], workers=2) == (4, 2, 1)  # one process, as the run's summary line prints
+    assert not frames.missing()
 
 
 def test_a_scene_that_fails_is_left_to_its_prepare_stage(tmp_path, monkeypatch):
@@ -66,7 +75,7 @@ def test_a_scene_that_fails_is_left_to_its_prepare_stage(tmp_path, monkeypatch):
         raise ValueError("a bug in a scene loader")
 
     monkeypatch.setattr(SceneLoader, "__call__", broken)
-    assert render_ahead_of(recipe, prepares, {}, workers=1) == (0, 0)  # no traceback from the pass itself
+    assert render_ahead_of(recipe, prepares, {}, workers=1) == (0, 0, 0)  # no traceback from the pass itself
 
 
 def test_default_jobs_follow_the_environment_and_stay_bounded(monkeypatch):

@@ -11,7 +11,7 @@ import io
 import os
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -259,7 +259,15 @@ def _worker_init() -> None:
     torch.set_num_threads(1)
 
 
-def render_ahead(sets: Sequence[RenderedFrames], workers: int = 1, progress: Callable[[int, int], None] | None = None) -> tuple[int, int]:
+class RenderedAhead(NamedTuple):
+    """What :func:`render_ahead` did: frames written, scenes loaded, processes that rendered them."""
+
+    frames: int
+    scenes: int
+    processes: int
+
+
+def render_ahead(sets: Sequence[RenderedFrames], workers: int = 1, progress: Callable[[int, int], None] | None = None) -> RenderedAhead:
     """Render into the cache every frame of ``sets`` that is not there yet, scene by scene.
 
     Reading a scene and building its BVH costs as much as rendering dozens of frames, and the
@@ -275,7 +283,8 @@ def render_ahead(sets: Sequence[RenderedFrames], workers: int = 1, progress: Cal
         progress: called with ``(frames done, frames to do)`` after each scene.
 
     Returns:
-        ``(frames rendered, scenes loaded)``.
+        ``(frames rendered, scenes loaded, processes)``: 1 process where there was at most one
+        scene, or the scenes' loader cannot be sent to another process.
     """
     import pickle
 
@@ -300,12 +309,13 @@ def render_ahead(sets: Sequence[RenderedFrames], workers: int = 1, progress: Cal
             done += _render_scene(job)
             if progress:
                 progress(done, total)
-        return done, len(todo)
+        return RenderedAhead(done, len(todo), 1)
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     failed: list[_SceneJob] = []
-    with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
+    processes = min(workers, len(todo))
+    with ProcessPoolExecutor(max_workers=processes, mp_context=multiprocessing.get_context("spawn"),
                              initializer=_worker_init) as pool:
         futures = {pool.submit(_render_scene, job): job for job in todo}
         for future in as_completed(futures):
@@ -324,4 +334,4 @@ def render_ahead(sets: Sequence[RenderedFrames], workers: int = 1, progress: Cal
         done += _render_scene(job)
         if progress:
             progress(done, total)
-    return done, len(todo)
+    return RenderedAhead(done, len(todo), processes)

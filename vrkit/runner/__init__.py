@@ -212,10 +212,10 @@ def _render_ahead(recipe: Recipe, todo: Sequence[Stage], adapters: dict[str, Any
         return
     start = time.perf_counter()
     progress.task(f"rendering the frames of {len(prepares)} prepare stage(s), scene by scene")
-    frames, scenes = render_ahead_of(recipe, prepares, adapters, jobs, progress.update)
-    if frames:
-        progress._print(f"rendered {frames} frame(s) of {scenes} scene(s) for {len(prepares)} prepare stage(s) "
-                        f"in {format_seconds(time.perf_counter() - start)} ({min(jobs, scenes)} process(es))")
+    done = render_ahead_of(recipe, prepares, adapters, jobs, progress.update)
+    if done.frames:
+        progress._print(f"rendered {done.frames} frame(s) of {done.scenes} scene(s) for {len(prepares)} prepare stage(s) "
+                        f"in {format_seconds(time.perf_counter() - start)} ({done.processes} process(es))")
 
 
 def _compute(recipe: Recipe, stage: Stage, folders: dict[str, Path], progress: Progress, adapters: dict[str, Any],

@@ -167,7 +167,7 @@ def render_ahead_of(recipe: Recipe, stages, adapters: dict[str, Any], workers: i
     not load) is left to the prepare stage that meets it, which reports it as its own failure,
     with its stage id and log. Returns ``(frames, scenes)`` rendered.
     """
-    from vrkit.render.frames import RenderedFrames, render_ahead
+    from vrkit.render.frames import RenderedAhead, RenderedFrames, render_ahead
 
     sets = []
     for stage in stages:
@@ -182,7 +182,7 @@ def render_ahead_of(recipe: Recipe, stages, adapters: dict[str, Any], workers: i
     try:
         return render_ahead(sets, workers, progress)
     except Exception:  # noqa: BLE001 - see above
-        return 0, 0
+        return RenderedAhead(0, 0, 0)
 
 
 # -- fit ---------------------------------------------------------------------------------------
