@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -274,6 +275,29 @@ class HardCodedDtype(BoringBEVModel):
         return super().forward(images.float(), intrinsics.float(), extrinsics.float())
 
 
+class SparseProduct(BoringBEVModel):
+    """Ends with a CSR matrix product, which has no bfloat16 kernel on the CPU (LSS's pooling had this bug)."""
+
+    def forward(self, images, intrinsics, extrinsics):
+        out = super().forward(images, intrinsics, extrinsics)
+        flat = out.flatten(1).T  # [C*X*Y, B]
+        n = flat.shape[0]
+        with warnings.catch_warnings():  # torch's "beta" notice
+            warnings.simplefilter("ignore")
+            eye = torch.sparse_csr_tensor(torch.arange(n + 1), torch.arange(n), torch.ones(n, dtype=flat.dtype), (n, n), check_invariants=False)
+        return (eye @ flat).T.reshape(out.shape)
+
+
+class LargeCancellation(BoringBEVModel):
+    """Adds and subtracts two equal matrix products of size 1e4: exact in float32, 20-odd off in bfloat16."""
+
+    def forward(self, images, intrinsics, extrinsics):
+        out = super().forward(images, intrinsics, extrinsics)
+        big = torch.full((1, 1, 1, out.shape[-1]), 1.0e4 / 3, device=out.device, dtype=out.dtype)
+        ones = torch.ones(out.shape[-1], out.shape[-1], device=out.device, dtype=out.dtype) / out.shape[-1]
+        return out + (out @ ones + big @ ones) - big @ ones - out @ ones
+
+
 class NoInputChecks(BoringBEVModel):
     """Drops the base class's input check and converts whatever it gets."""
 
@@ -314,6 +338,8 @@ class SeedlessInit(BoringBEVModel):
         (ForgetsWeights, "check_state_dict_round_trip", "BEV model ForgetsWeights should give identical logits after load_state_dict into a new instance; found a largest difference of"),
         (PlainTensorAttribute, "check_device", "BEV model PlainTensorAttribute should register every tensor it keeps as a parameter or buffer (so it follows .to(device)); found plain tensor attribute(s) PlainTensorAttribute.scale"),
         (HardCodedDtype, "check_follows_dtype", "BEV model HardCodedDtype should run on float64 inputs after model.double(); found RuntimeError"),
+        (SparseProduct, "check_mixed_precision", "BEV model SparseProduct should run under bfloat16 autocast (trainer.precision bf16-mixed); found NotImplementedError"),
+        (LargeCancellation, "check_mixed_precision", "BEV model LargeCancellation should give logits under bfloat16 autocast within 0.05 of float32's (relative to 1 + max |logit|); found"),
         (NoInputChecks, "check_refuses_bad_input", "BEV model NoInputChecks should refuse images without the batch dimension with vrkit.errors.ShapeError; found it returned shape [1, 2, 32, 24]"),
         (NoBatchDim, "check_refuses_bad_input", "BEV model NoBatchDim should refuse images without the batch dimension with vrkit.errors.ShapeError; found ValueError"),
     ],

@@ -232,6 +232,55 @@ def check_follows_dtype(plugin: Any, grid: BEVGrid | None = None) -> None:
         raise fail(_subject(plugin), "return float64 logits after model.double() with float64 inputs", f"dtype {out.dtype}")
 
 
+#: Largest difference between bfloat16-autocast and float32 logits, relative to ``1 + max |logit|``.
+#: bfloat16 keeps 8 significant bits (rounding 2^-9 = 0.002 per operation); vrkit's models measure
+#: 0.0003-0.005 in eval mode, so 0.05 leaves a tenfold margin and still catches geometry that
+#: autocast has quietly computed in bfloat16 (a pixel's worth of error in the projection).
+MIXED_PRECISION_TOLERANCE = 0.05
+
+
+def check_mixed_precision(plugin: Any, grid: BEVGrid | None = None) -> None:
+    """Under bfloat16 autocast (Lightning's ``bf16-mixed``, which ``trainer.precision: auto`` picks
+    where the device computes bfloat16 natively) the model runs, its eval-mode logits stay within
+    :data:`MIXED_PRECISION_TOLERANCE` of float32's, and a training step's gradients are finite.
+
+    Parts that need float32 (sparse products, which have no bfloat16 kernels, or projective
+    geometry) must run outside autocast, as the LSS pooling does: ``torch.autocast(device_type,
+    enabled=False)`` around them, with float32 inputs.
+    """
+    grid = _grid(plugin, grid)
+    model = _make(plugin, grid).eval()
+    inputs = _default_inputs(model)
+    device = inputs[0].device.type
+    with torch.no_grad():
+        full = _run(plugin, model, inputs, "float32 inputs")
+        try:
+            with torch.autocast(device, dtype=torch.bfloat16):
+                mixed = model(*inputs)
+        except Exception as err:
+            raise fail(_subject(plugin), "run under bfloat16 autocast (trainer.precision bf16-mixed)", f"{type(err).__name__}: {err}") from err
+    if not isinstance(mixed, torch.Tensor) or list(mixed.shape) != list(full.shape) or not mixed.is_floating_point():
+        found = f"{mixed.dtype} shape {list(mixed.shape)}" if isinstance(mixed, torch.Tensor) else f"a {type(mixed).__name__}"
+        raise fail(_subject(plugin), f"return float logits of shape {list(full.shape)} under bfloat16 autocast", found)
+    if not torch.isfinite(mixed).all():
+        raise fail(_subject(plugin), "return finite logits under bfloat16 autocast", "NaN or infinite values")
+    worst = float((mixed.float() - full).abs().max()) / (1.0 + float(full.abs().max()))
+    if worst > MIXED_PRECISION_TOLERANCE:
+        raise fail(_subject(plugin), f"give logits under bfloat16 autocast within {MIXED_PRECISION_TOLERANCE} of float32's "
+                   "(relative to 1 + max |logit|)", f"{worst:.3g}")
+    model.train()
+    try:
+        with torch.autocast(device, dtype=torch.bfloat16):
+            out = model(*inputs)
+        weights = torch.randn(out.shape, generator=torch.Generator().manual_seed(1)).to(out.device)
+        (out.float() * weights).sum().backward()
+    except Exception as err:
+        raise fail(_subject(plugin), "train under bfloat16 autocast (forward and backward)", f"{type(err).__name__}: {err}") from err
+    bad = [n for n, p in model.named_parameters() if p.grad is not None and not torch.isfinite(p.grad).all()]
+    if bad:
+        raise fail(_subject(plugin), "give finite gradients under bfloat16 autocast", f"NaN or infinite gradients in {', '.join(bad[:5])}")
+
+
 def check_deterministic(plugin: Any, grid: BEVGrid | None = None) -> None:
     """The same seed gives the same initial weights, and the same input the same logits."""
     grid = _grid(plugin, grid)
@@ -384,6 +433,7 @@ BEV_CHECKS: tuple[Check, ...] = tuple(
         check_image_sizes,
         check_device,
         check_follows_dtype,
+        check_mixed_precision,
         check_deterministic,
         check_gradient_flow,
         check_state_dict_round_trip,
