@@ -3,7 +3,7 @@
 bfloat16 mixed precision (Lightning's ``bf16-mixed``: float32 weights, bfloat16 convolutions and
 products under autocast) pays only where the hardware computes bfloat16 natively: CUDA GPUs from
 Ampere on, and CPUs with AMX or AVX512-BF16. There a BEV training step is much faster (the compact
-LSS of pitch_sweep: 1.8x on a two-core Sapphire Rapids, ``benchmarks/bench_training_step.py``);
+LSS of pitch_sweep: 1.5x on a two-core Sapphire Rapids, ``benchmarks/bench_training_step.py``);
 elsewhere bfloat16 is emulated and slower than float32, so ``auto`` falls back to ``32-true``.
 """
 

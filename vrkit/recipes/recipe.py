@@ -197,9 +197,10 @@ class Recipe:
 
     ``source_rig`` and ``targets`` are :class:`vrkit.rig.RigSpec` values (targets carry their
     ``deltas`` and are named uniquely); ``trainer`` is the plain mapping handed to
-    ``lightning.Trainer`` for BEV training, ``precision: auto`` resolved for this machine
-    (:mod:`vrkit.training.precision`); ``fit_trainer`` is the one view-synthesizer fits get. :meth:`to_dict` is the fully resolved configuration (includes merged,
-    ``--set`` applied, defaults filled, relative paths made absolute), in recipe units.
+    ``lightning.Trainer`` for BEV training, with ``precision: auto`` resolved for this machine
+    (:mod:`vrkit.nn.precision`), and ``fit_trainer`` the one view-synthesizer fits get.
+    :meth:`to_dict` is the fully resolved configuration (includes merged, ``--set`` applied,
+    defaults filled, relative paths made absolute), in recipe units.
     """
 
     name: str
@@ -224,6 +225,7 @@ class Recipe:
     config: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
     #: Every trained model, Worldsheet fit and transform runs once per seed; ``seed`` is the first.
     seeds: tuple[int, ...] = ()
+    #: ``trainer`` for view-synthesizer fits (they keep float32 under ``precision: auto``); default ``trainer``.
     fit_trainer: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:

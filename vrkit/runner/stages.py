@@ -159,13 +159,14 @@ def run_prepare(ctx: StageContext) -> dict[str, Any]:
 
 
 def render_ahead_of(recipe: Recipe, stages, adapters: dict[str, Any], workers: int = 1,
-                    progress: Callable[[int, int], None] | None = None) -> tuple[int, int]:
+                    progress: Callable[[int, int], None] | None = None) -> "RenderedAhead":
     """Render, scene by scene and in ``workers`` processes, the frames the prepare ``stages`` will read.
 
     The prepare stages then read them from the render cache (:func:`vrkit.render.frames.render_ahead`).
     Whatever goes wrong here (a split the data lacks, a rig it cannot render, a scene that does
     not load) is left to the prepare stage that meets it, which reports it as its own failure,
-    with its stage id and log. Returns ``(frames, scenes)`` rendered.
+    with its stage id and log. Returns what :func:`~vrkit.render.frames.render_ahead` did (frames,
+    scenes, processes), all zero when the pass itself failed.
     """
     from vrkit.render.frames import RenderedAhead, RenderedFrames, render_ahead
 
