@@ -7,9 +7,9 @@ part of the LSS step is timed forward and backward on its own: the graph is cut 
 parts, and each part's backward is run from the gradient the next part sent back, so the parts
 add up to one step. The same step under Lightning (``trainer.fit``, per-step wall time from a
 callback) shows what the framework adds, and the same in float32 against ``trainer.precision:
-auto`` (bf16-mixed where the device has native bfloat16), interleaved. With ``--compile`` it also times ``torch.compile`` of
-the model: the first (compiling) step, the steady step, and whether the compile time is paid
-back within the recipe's step count.
+auto`` (bf16-mixed where the device has native bfloat16), interleaved. With ``--compile`` it also
+times ``torch.compile`` of the model: the first (compiling) step, the steady step, and whether
+the compile time is paid back within the recipe's step count.
 
 Run: ``.venv/bin/python benchmarks/bench_training_step.py [--recipe recipes/pitch_sweep.yaml]
 [--steps 20] [--rounds 3] [--compile]``
