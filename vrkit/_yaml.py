@@ -32,10 +32,15 @@ def load_yaml(text: str) -> Any:
     Syntax errors are ``yaml.YAMLError`` as before. YAML's merge key (``<<: *defaults``) may still
     be overridden by the mapping's own keys: that is what it is for.
     """
-    data = yaml.safe_load(text)
-    if text.strip():
-        _check(yaml.compose(text, Loader=yaml.SafeLoader), ())
-    return data
+    loader = yaml.SafeLoader(text)
+    try:  # one parse: the node tree is checked, then built (what yaml.safe_load does in one step)
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _check(node, ())
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
 
 
 def _check(node: yaml.Node | None, path: tuple) -> None:
