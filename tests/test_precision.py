@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from vrkit import BEVModel
 from vrkit.nn import precision
 from vrkit.nn.precision import auto_precision, resolve_precision
 
@@ -56,6 +57,19 @@ def test_auto_resolves_for_bev_training_and_leaves_fits_in_float32(monkeypatch):
     assert resolve_precision({}) == ({}, {})
 
 
+def test_auto_keeps_float32_for_a_model_that_declares_it(monkeypatch):
+    monkeypatch.setattr(precision, "native_bf16", lambda accelerator: True)
+
+    class Float32Model(BEVModel):
+        mixed_precision = False
+
+    assert BEVModel.mixed_precision is True
+    assert resolve_precision({"precision": "auto"}, BEVModel)[0] == {"precision": "bf16-mixed"}
+    assert resolve_precision({"precision": "auto"}, Float32Model) == ({"precision": "32-true"}, {"precision": "32-true"})
+    # An explicit precision is the user's choice, whatever the model declares.
+    assert resolve_precision({"precision": "bf16-mixed"}, Float32Model)[0] == {"precision": "bf16-mixed"}
+
+
 def test_the_plan_keys_the_resolved_precision(recipe_file, monkeypatch):  # noqa: F811
     keys = {}
     for native in (True, False):
@@ -70,3 +84,11 @@ def test_the_plan_keys_the_resolved_precision(recipe_file, monkeypatch):  # noqa
     explicit = plan_of(recipe_file, ["trainer.precision=32-true"])
     assert keys[True]["fit/learned"].key == keys[False]["fit/learned"].key == explicit["fit/learned"].key
     assert explicit["train/source"].key == keys[False]["train/source"].key
+
+
+def test_the_plan_trains_a_float32_model_in_float32_under_auto(recipe_file, monkeypatch):  # noqa: F811
+    monkeypatch.setattr(precision, "native_bf16", lambda accelerator: True)
+    model_cls = make_registry().get("bev_models", "lss")
+    monkeypatch.setattr(model_cls, "mixed_precision", False, raising=False)
+    plan = plan_of(recipe_file, ["trainer.precision=auto"])
+    assert plan["train/source"].inputs["trainer"]["precision"] == "32-true"

@@ -355,6 +355,13 @@ def test_declared_unused_parameters_are_exempt():
     bev_checks.check_gradient_flow(DetachedEncoderDeclared)
 
 
+def test_a_model_that_declares_float32_is_not_checked_under_autocast():
+    class SparseProductDeclared(SparseProduct):
+        mixed_precision = False  # precision: auto trains it in 32-true (tests/test_precision.py)
+
+    bev_checks.check_mixed_precision(SparseProductDeclared)
+
+
 def test_stride_violation_must_be_refused():
     class AcceptsAnySize(NoInputChecks):
         def forward(self, images, intrinsics, extrinsics):

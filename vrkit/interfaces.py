@@ -174,6 +174,12 @@ class BEVModel(nn.Module, ABC):
     #: (e.g. a head used only in another mode); the conformance kit's gradient check skips them.
     unused_parameters: ClassVar[tuple[str, ...]] = ()
 
+    #: Whether ``trainer.precision: auto`` may train this model in bfloat16 mixed precision where
+    #: the device has it. A model whose numerics need float32 throughout sets False: ``auto`` then
+    #: trains it in ``32-true``, and the conformance kit skips its mixed-precision check. An explicit
+    #: ``precision`` in a recipe is the user's choice and still applies.
+    mixed_precision: ClassVar[bool] = True
+
     @classmethod
     def example_options(cls) -> dict[str, Any]:
         """Options for a small, fast instance: used by :mod:`vrkit.testing` and ``vrkit plugins --check``."""

@@ -31,15 +31,16 @@ def auto_precision(accelerator: object = "auto") -> str:
     return "bf16-mixed" if native_bf16(accelerator) else "32-true"
 
 
-def resolve_precision(trainer: dict) -> tuple[dict, dict]:
+def resolve_precision(trainer: dict, model_cls: type | None = None) -> tuple[dict, dict]:
     """``(BEV training options, view-synthesizer fit options)`` of a recipe's trainer block.
 
     Only ``precision: auto`` differs between the two: BEV training gets :func:`auto_precision`,
     synthesizer fits get ``32-true``, because their geometry (projecting a mesh to pixel
-    coordinates under autocast) would lose a pixel's worth of precision in bfloat16. An explicit
-    precision applies to both, as Lightning's own argument does.
+    coordinates under autocast) would lose a pixel's worth of precision in bfloat16. A BEV model
+    class with ``mixed_precision = False`` (:class:`vrkit.BEVModel`) gets ``32-true`` under ``auto``
+    too. An explicit precision applies to both, as Lightning's own argument does.
     """
     if str(trainer.get("precision")) != AUTO:
         return dict(trainer), dict(trainer)
-    return ({**trainer, "precision": auto_precision(trainer.get("accelerator", "auto"))},
-            {**trainer, "precision": "32-true"})
+    bev = auto_precision(trainer.get("accelerator", "auto")) if getattr(model_cls, "mixed_precision", True) else "32-true"
+    return {**trainer, "precision": bev}, {**trainer, "precision": "32-true"}

@@ -366,7 +366,7 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
     experiments, skipped = _evaluation_only(cfg, experiments, checkpoint, ctx)
     _check_steps(cfg, experiments, checkpoint, ctx)
     _check_trainer(cfg["trainer"], ctx)
-    trainer, fit_trainer = resolve_precision(cfg["trainer"])
+    trainer, fit_trainer = resolve_precision(cfg["trainer"], model.cls)
     outputs = OutputsSpec(dir=Path(cfg["outputs"]["dir"]), **{k: v for k, v in cfg["outputs"].items() if k != "dir"})
     seeds = _seeds(cfg, ctx)
     return Recipe(

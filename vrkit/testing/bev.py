@@ -246,10 +246,13 @@ def check_mixed_precision(plugin: Any, grid: BEVGrid | None = None) -> None:
 
     Parts that need float32 (sparse products, which have no bfloat16 kernels, or projective
     geometry) must run outside autocast, as the LSS pooling does: ``torch.autocast(device_type,
-    enabled=False)`` around them, with float32 inputs.
+    enabled=False)`` around them, with float32 inputs. A model whose class sets
+    ``mixed_precision = False`` is never trained in bfloat16 under ``auto``, so it is not checked.
     """
     grid = _grid(plugin, grid)
     model = _make(plugin, grid).eval()
+    if not getattr(model, "mixed_precision", True):
+        return
     inputs = _default_inputs(model)
     device = inputs[0].device.type
     with torch.no_grad():
