@@ -276,6 +276,16 @@ def test_splits_option_and_fallback(copy):
         _adapter(copy).frames("train")
 
 
+def test_a_splits_file_that_names_a_split_twice_is_refused(copy):
+    # json.loads would keep the second "train" list and drop the first without a word.
+    (copy / V / "splits.json").write_text('{"train": ["train-boring-train"], "val": ["val-boring-val"], "train": []}')
+    with pytest.raises(ConfigError) as info:
+        _adapter(copy)
+    assert str(info.value) == f"{copy / V / 'splits.json'}: train: given twice in one JSON object; JSON would keep the last silently"
+    (copy / V / "splits.json").write_text('{"train": ["train-boring-train"], "val": ["val-boring-val"]}')
+    assert _adapter(copy).splits() == ("train", "val")
+
+
 # -- bad input --------------------------------------------------------------------------------------
 
 

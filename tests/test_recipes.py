@@ -366,6 +366,15 @@ def test_a_key_given_twice_is_refused_not_silently_overwritten(tmp_path):
     assert merged["train"] == {"lr": 0.2, "batch_size": 2} and merged["x"] == {"lr": 0.1, "batch_size": 2}
 
 
+def test_json_files_refuse_a_key_given_twice_too():
+    from vrkit._yaml import DuplicateKeyError, load_json
+
+    assert load_json('{"a": [1, {"b": 2}], "c": null, "d": {"b": 3}}') == {"a": [1, {"b": 2}], "c": None, "d": {"b": 3}}
+    with pytest.raises(DuplicateKeyError) as info:
+        load_json('{"a": [1, {"b": 2, "b": 3}]}')  # json.loads would give {"a": [1, {"b": 3}]}
+    assert info.value.path == ("a", 1, "b") and info.value.reason.startswith("given twice in one JSON object")
+
+
 def test_a_plugin_that_fails_to_import_fails_validation_with_its_cause(tmp_path):
     broken = EntryPoint("broken", "vrkit_no_such_module_xyz:Model", "vrkit.bev_models")
     err = error_of(write(tmp_path, "r.yaml", BASE), ["model.name=broken"], make_registry([broken]))

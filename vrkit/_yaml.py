@@ -1,12 +1,15 @@
-"""YAML as vrkit reads it: ``yaml.safe_load`` that refuses a key given twice in one mapping.
+"""YAML and JSON as vrkit reads them: ``yaml.safe_load`` / ``json.loads`` that refuse a key given
+twice in one mapping.
 
-PyYAML keeps the last of two equal keys without a word, so a recipe that sets ``lr`` twice in one
-``train:`` block silently trains with the second. vrkit refuses it instead, naming the key path
-and both lines.
+PyYAML and ``json`` keep the last of two equal keys without a word, so a recipe that sets ``lr``
+twice in one ``train:`` block silently trains with the second, and a splits file that names
+``"train"`` twice silently drops the first list of scenes. vrkit refuses it instead, naming the key
+path (and, for YAML, both lines).
 """
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import yaml
@@ -15,14 +18,17 @@ _MERGE = "tag:yaml.org,2002:merge"
 
 
 class DuplicateKeyError(ValueError):
-    """A key given twice in one mapping: ``path`` (keys and list indices) and both 1-based lines."""
+    """A key given twice in one mapping: ``path`` (keys and list indices) and both 1-based lines
+    (None for JSON, whose parser does not report positions)."""
 
-    def __init__(self, path: tuple, first_line: int, second_line: int):
+    def __init__(self, path: tuple, first_line: int | None = None, second_line: int | None = None):
         self.path, self.first_line, self.second_line = path, first_line, second_line
         super().__init__(self.reason)
 
     @property
     def reason(self) -> str:
+        if self.first_line is None:
+            return "given twice in one JSON object; JSON would keep the last silently"
         return f"given twice in one mapping (lines {self.first_line} and {self.second_line}); YAML would keep the last silently"
 
 
@@ -57,3 +63,29 @@ def _check(node: yaml.Node | None, path: tuple) -> None:
     elif isinstance(node, yaml.SequenceNode):
         for i, item in enumerate(node.value):
             _check(item, (*path, i))
+
+
+class _Pairs(list):
+    """A JSON object as its ``(key, value)`` pairs, in order, before duplicates are looked for."""
+
+
+def load_json(text: str) -> Any:
+    """``json.loads(text)``; a key repeated within one object raises :class:`DuplicateKeyError`.
+
+    Syntax errors are ``json.JSONDecodeError`` (a ``ValueError``) as before.
+    """
+    return _unique(json.loads(text, object_pairs_hook=_Pairs), ())
+
+
+def _unique(value: Any, path: tuple) -> Any:
+    # Objects are built outside the parser's hook, which sees one object and not where it lies.
+    if isinstance(value, _Pairs):
+        out: dict = {}
+        for key, item in value:
+            if key in out:
+                raise DuplicateKeyError((*path, key))
+            out[key] = _unique(item, (*path, key))
+        return out
+    if isinstance(value, list):
+        return [_unique(item, (*path, i)) for i, item in enumerate(value)]
+    return value

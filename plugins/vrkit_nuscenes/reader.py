@@ -745,12 +745,12 @@ def _read_mapping(path: Path) -> Any:
         text = path.read_text()
     except OSError as err:
         raise ConfigError(f"cannot read the splits file: {err.strerror or err}", file=str(path)) from None
-    from vrkit._yaml import DuplicateKeyError, load_yaml
+    from vrkit._yaml import DuplicateKeyError, load_json, load_yaml
 
     try:
         if path.suffix in (".yaml", ".yml"):
             return load_yaml(text)
-        return json.loads(text)
+        return load_json(text)
     except DuplicateKeyError as err:
         raise ConfigError(err.reason, file=str(path), key=".".join(map(str, err.path))) from None
     except ValueError as err:
