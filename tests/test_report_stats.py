@@ -15,6 +15,7 @@ from vrkit.report.tables import (
     markdown_table,
     mean_gaps,
     select_fractions,
+    total_gaps,
     summarize_rows,
     with_val_choice,
 )
@@ -95,6 +96,34 @@ def test_gap_is_computed_per_seed_then_summarised():
     assert cell["iou_ci_low"] < cell["iou"] < cell["iou_ci_high"]
     gaps = mean_gaps(rows, ["t"])
     assert gaps["nvs@1"]["mean"] == pytest.approx(sum(per_seed) / 3) and gaps["nvs@1"]["targets"] == 1
+
+
+def test_total_gap_weighs_each_target_by_its_gap():
+    # Two targets, two seeds. Target "a" has a gap of 0.20, "b" of 0.02 (just above MIN_GAP): the
+    # mean of the shares is pulled around by "b", the share of the summed gap is not.
+    iou = {  # seed: {(kind, rig): IoU}
+        0: {("source", "a"): 0.10, ("oracle", "a"): 0.30, ("nvs", "a"): 0.26,
+            ("source", "b"): 0.30, ("oracle", "b"): 0.32, ("nvs", "b"): 0.27},
+        1: {("source", "a"): 0.12, ("oracle", "a"): 0.32, ("nvs", "a"): 0.28,
+            ("source", "b"): 0.30, ("oracle", "b"): 0.32, ("nvs", "b"): 0.33},
+    }
+    evals = [(_info(kind, kind, rig, seed), {"iou": v}) for seed, cells in iou.items() for (kind, rig), v in cells.items()]
+    rows = make_rows(evals, ["a", "b"])
+    total, mean = total_gaps(rows, ["a", "b"])["nvs"], mean_gaps(rows, ["a", "b"])["nvs"]
+    # seed 0: (0.16 - 0.03) / (0.20 + 0.02) = 0.5909; seed 1: (0.16 + 0.03) / 0.22 = 0.8636
+    assert total["per_seed"] == pytest.approx({0: 0.13 / 0.22, 1: 0.19 / 0.22})
+    assert total["targets"] == 2 and total["mean"] == pytest.approx(0.16 / 0.22)
+    s = summarize([0.13 / 0.22, 0.19 / 0.22])
+    assert (total["ci_low"], total["ci_high"]) == pytest.approx((s["ci_low"], s["ci_high"]))
+    # per-target shares: seed 0 (0.8 - 1.5) / 2 = -0.35, seed 1 (0.8 + 1.5) / 2 = 1.15
+    assert mean["per_seed"] == pytest.approx({0: -0.35, 1: 1.15})
+    # a seed missing the method on one target does not count
+    partial = [r for r in rows if not (r["seed"] == 1 and r["kind"] == "nvs" and r["rig"] == "b")]
+    assert total_gaps(partial, ["a", "b"])["nvs"]["per_seed"] == pytest.approx({0: 0.13 / 0.22})
+    table = markdown_table(summarize_rows(rows), ["source", "a", "b"], mean_gap=mean_gaps(rows, ["a", "b"]),
+                           total_gap=total_gaps(rows, ["a", "b"]))
+    assert table.splitlines()[0].endswith("| mean gap | total gap |")
+    assert table.splitlines()[3].startswith("| nvs |") and table.splitlines()[3].endswith(f"| 40% ± 953% | 73% ± 173% |")
 
 
 def test_the_fraction_is_picked_on_the_validation_split_never_on_test():

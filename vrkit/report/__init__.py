@@ -36,6 +36,7 @@ from vrkit.report.tables import (
     make_rows,
     markdown_table,
     mean_gaps,
+    total_gaps,
     rows_to_csv,
     rows_to_json,
     select_fractions,
@@ -210,6 +211,7 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
     }
     _write(out / "results.csv", rows_to_csv([*rows, *summary]))
     _write(out / "results.json", rows_to_json(rows, {**meta, "summary": clean_rows(summary), "mean_gap": study["mean_gap"],
+                                                     "total_gap": study["total_gap"],
                                                      "fraction_choice": study["fraction_choice_list"],
                                                      "comparisons": study["comparisons"]}))
 
@@ -228,7 +230,8 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
     for name, data in nvs.items():
         _write(out / "examples" / f"nvs_{name}.png", data)
 
-    tables = {"main": markdown_table(shown, rig_order, mean_gap=study["mean_gap"] if _has_gap(shown) else None),
+    tables = {"main": markdown_table(shown, rig_order, mean_gap=study["mean_gap"] if _has_gap(shown) else None,
+                                   total_gap=study["total_gap"] if _has_gap(shown) else None),
               "fractions": markdown_table(study["fraction_rows"], rig_order) if study["fraction_rows"] else "",
               "choice": _choice_table(study["fraction_choice"]),
               "comparisons": _comparison_table(study["comparisons"])}
@@ -263,7 +266,7 @@ def summarize_study(recipe: Recipe, rows: list[dict]) -> dict[str, Any]:
     ``summary``: one row per cell (mean, sd, interval); ``shown``: the cells of the main table (an
     NVS experiment with a validation choice shows its ``@val`` row, not each fraction);
     ``fraction_rows``: the per-fraction cells left out of it; ``fraction_choice``; ``mean_gap``
-    per method; ``comparisons``: paired tests per rig and on the mean gap.
+    and ``total_gap`` per method; ``comparisons``: paired tests per rig and on both gaps over the targets.
     """
     choice = select_fractions(rows)
     full = with_val_choice(rows, choice)
@@ -271,19 +274,21 @@ def summarize_study(recipe: Recipe, rows: list[dict]) -> dict[str, Any]:
     chosen_exps = {exp for exp, _ in choice}
     per_fraction = [r for r in summary if r["kind"] == "nvs" and r["experiment"] in chosen_exps and not r["method"].endswith(f"@{VAL_BEST}")]
     shown = [r for r in summary if r not in per_fraction]
-    gaps = mean_gaps(full, recipe.target_names)
+    gaps, totals = mean_gaps(full, recipe.target_names), total_gaps(full, recipe.target_names)
     pairs = default_pairs(shown)
     comparisons = compare_methods(full, pairs)
-    for a, b in pairs:  # the same test on the per-seed gap averaged over the targets
-        ga, gb = gaps.get(a), gaps.get(b)
-        if ga and gb:
-            seeds = sorted(set(ga["per_seed"]) & set(gb["per_seed"]))
-            if seeds:
-                test = paired_test([ga["per_seed"][s] for s in seeds], [gb["per_seed"][s] for s in seeds])
-                comparisons.append({"rig": "mean gap", "a": a, "b": b, "seeds": seeds, **test})
+    for name, over in (("mean gap", gaps), ("total gap", totals)):  # the same test on the per-seed gaps over the targets
+        for a, b in pairs:
+            ga, gb = over.get(a), over.get(b)
+            if ga and gb:
+                seeds = sorted(set(ga["per_seed"]) & set(gb["per_seed"]))
+                if seeds:
+                    test = paired_test([ga["per_seed"][s] for s in seeds], [gb["per_seed"][s] for s in seeds])
+                    comparisons.append({"rig": name, "a": a, "b": b, "seeds": seeds, **test})
     return {"summary": summary, "shown": shown, "fraction_rows": per_fraction, "fraction_choice": choice,
             "fraction_choice_list": [{"experiment": e, "rig": r, "fraction": f} for (e, r), f in choice.items()],
             "mean_gap": gaps,
+            "total_gap": totals,
             "comparisons": comparisons}
 
 
@@ -302,7 +307,7 @@ def _comparison_table(comparisons: list[dict]) -> str:
     for c in comparisons:
         if c["n"] < 2:
             continue
-        pct = c["rig"] == "mean gap"
+        pct = c["rig"] in ("mean gap", "total gap")
         scale, unit = (100, " pp") if pct else (1, "")
         diff = f"{scale * c['mean_diff']:+.{0 if pct else 3}f}{unit} ({scale * c['ci_low']:+.{0 if pct else 3}f}, {scale * c['ci_high']:+.{0 if pct else 3}f})"
         lines.append(f"| {c['rig']} | {c['a']} | {c['b']} | {c['n']} | {diff} | {c['p']:.3f} | {'yes' if c['significant'] else 'no'} |")
@@ -384,14 +389,20 @@ def _train_lines(meta: dict) -> list[str]:
     return lines
 
 
+#: What the two gap columns over the targets are (vrkit.report.tables explains why there are two).
+_GAP_COLUMNS = (" Mean gap: the per-target shares averaged over the targets (a target with a small gap weighs as "
+                "much as one with a large gap). Total gap: the share of the gap summed over the targets, "
+                "sum(IoU - IoU_source) / sum(IoU_oracle - IoU_source), which weighs each target by its gap.")
+
+
 def _seeds_note(recipe: Recipe) -> str:
     seeds = recipe.seeds
     if len(seeds) < 2:
         return (f" One seed ({seeds[0]}): no interval; run `--set seeds=[0,1,2]` for means with 95% intervals "
-                "(differences of a few points between cells are within seed noise).")
+                "(differences of a few points between cells are within seed noise)." + _GAP_COLUMNS)
     return (f" Mean over {len(seeds)} seeds ({', '.join(map(str, seeds))}) ± the half-width of the {INTERVAL_METHOD}; "
-            "the gap share is computed per seed (that seed's source and oracle), then summarised. Mean gap: the share "
-            "averaged over the targets, per seed, then summarised.")
+            "the gap share is computed per seed (that seed's source and oracle), then summarised, and so are both gap "
+            "columns." + _GAP_COLUMNS)
 
 
 def _statistics_lines(recipe: Recipe, tables: dict) -> list[str]:
@@ -404,8 +415,8 @@ def _statistics_lines(recipe: Recipe, tables: dict) -> list[str]:
                   "Every fraction on the test split:", "", tables["fractions"], ""]
     if tables["comparisons"]:
         lines += ["## Paired comparisons", "",
-                  f"Test: {TEST_METHOD}. Differences are `method` minus `against` in IoU (mean gap: in percentage points of "
-                  "the gap share). With three seeds a difference needs to be large and consistent to be significant.", "",
+                  f"Test: {TEST_METHOD}. Differences are `method` minus `against` in IoU (mean and total gap: in percentage "
+                  "points of the gap share). With three seeds a difference needs to be large and consistent to be significant.", "",
                   tables["comparisons"], ""]
     return lines
 

@@ -17,6 +17,12 @@ The share of the source-to-oracle gap a method recovers on a rig is
 experiments of those kinds on the same rig *and seed*; it is computed per seed and then
 summarised, and left empty when either is missing or when the gap is smaller than
 :data:`MIN_GAP` (a ratio of two tiny differences means nothing).
+
+Over several targets there are two summaries (both per seed, then summarised over seeds): the
+*mean gap* averages the per-target shares, so a target whose gap is barely above ``MIN_GAP``
+weighs as much as one with a large gap and its noisy ratio can dominate; the *total gap* is the
+share of the gap summed over the targets, ``sum(IoU - IoU_source) / sum(IoU_oracle - IoU_source)``
+(:func:`total_gaps`), which weighs each target by its gap.
 """
 
 from __future__ import annotations
@@ -32,7 +38,7 @@ from vrkit.report.stats import paired_test, summarize
 from vrkit.rig.rig import deltas_to_recipe
 
 __all__ = ["ResultRow", "make_rows", "add_gap", "rows_to_csv", "rows_to_json", "markdown_table", "MIN_GAP", "method_name",
-           "summarize_rows", "clean_rows", "select_fractions", "with_val_choice", "mean_gaps", "compare_methods", "VAL_BEST",
+           "summarize_rows", "clean_rows", "select_fractions", "with_val_choice", "mean_gaps", "total_gaps", "compare_methods", "VAL_BEST",
            "plus_minus"]
 
 #: Oracle-minus-source IoU below which the recovered share is not reported.
@@ -198,6 +204,40 @@ def mean_gaps(rows: Sequence[ResultRow], targets: Sequence[str]) -> dict[str, di
     return out
 
 
+def total_gaps(rows: Sequence[ResultRow], targets: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Per method: the share of the source-to-oracle gap summed over ``targets``, per seed, then summarised.
+
+    For one seed it is ``sum_t (IoU_t - IoU_source_t) / sum_t (IoU_oracle_t - IoU_source_t)`` over
+    the targets where that seed has a source and an oracle IoU; a seed counts for a method when the
+    method has every one of them, and when the summed gap is at least :data:`MIN_GAP`. Returns
+    the shape of :func:`mean_gaps`.
+    """
+    def test_iou(kind: str) -> dict[tuple[int, str], float]:
+        return {(r["seed"], r["rig"]): r["iou"] for r in rows
+                if r["kind"] == kind and r.get("split", "test") == "test" and r["rig"] in targets}
+
+    source, oracle = test_iou("source"), test_iou("oracle")
+    need: dict[int, list[str]] = {}
+    for seed, rig in source:
+        if (seed, rig) in oracle:
+            need.setdefault(seed, []).append(rig)
+    by: dict[str, dict[int, dict[str, float]]] = {}
+    for r in rows:
+        if r.get("split", "test") == "test" and r["rig"] in targets and r["kind"] not in ("source", "oracle"):
+            by.setdefault(r["method"], {}).setdefault(r["seed"], {})[r["rig"]] = r["iou"]
+    out = {}
+    for method, seeds in by.items():
+        per_seed = {}
+        for seed, iou in seeds.items():
+            rigs = need.get(seed, [])
+            gap = math.fsum(oracle[seed, t] - source[seed, t] for t in rigs)
+            if rigs and all(t in iou for t in rigs) and gap >= MIN_GAP:
+                per_seed[seed] = math.fsum(iou[t] - source[seed, t] for t in rigs) / gap
+        if per_seed:
+            out[method] = {"per_seed": per_seed, "targets": len(need[next(iter(per_seed))]), **summarize(list(per_seed.values()))}
+    return out
+
+
 def compare_methods(rows: Sequence[ResultRow], pairs: Sequence[tuple[str, str]]) -> list[dict[str, Any]]:
     """Paired tests of IoU between two methods on each rig both were evaluated on, over the seeds
     both have there (:func:`vrkit.report.stats.paired_test`)."""
@@ -259,10 +299,12 @@ _KIND_ORDER = {"source": 0, "source_star": 1, "extrinsic_aug": 2, "nvs": 3, "ora
 
 
 def markdown_table(rows: Sequence[ResultRow], rig_order: Sequence[str], rig_titles: Mapping[str, str] | None = None,
-                   mean_gap: Mapping[str, Mapping[str, Any]] | None = None) -> str:
+                   mean_gap: Mapping[str, Mapping[str, Any]] | None = None,
+                   total_gap: Mapping[str, Mapping[str, Any]] | None = None) -> str:
     """A Table-1-style table of summary rows (or per-seed rows of one seed): one line per method,
     one column per rig; ``IoU ± half-width (gap% ± half-width)`` cells, the interval where there
-    are several seeds. ``mean_gap`` (from :func:`mean_gaps`) adds a last column."""
+    are several seeds. ``mean_gap`` (from :func:`mean_gaps`) and ``total_gap`` (from
+    :func:`total_gaps`) add a column each."""
     rows = [r for r in rows if r.get("split", "test") == "test"]
     rigs = [r for r in rig_order if any(row["rig"] == r for row in rows)]
     methods: list[str] = []
@@ -273,8 +315,9 @@ def markdown_table(rows: Sequence[ResultRow], rig_order: Sequence[str], rig_titl
     methods.sort(key=lambda m: _KIND_ORDER.get(kind_of[m], 9))
     cell = {(row["method"], row["rig"]): row for row in rows}
     titles = rig_titles or {}
-    head = "| method | " + " | ".join(titles.get(r, r) for r in rigs) + " |" + (" mean gap |" if mean_gap else "")
-    lines = [head, "|" + "---|" * (len(rigs) + 1 + bool(mean_gap))]
+    extra = [(title, g) for title, g in (("mean gap", mean_gap), ("total gap", total_gap)) if g]
+    head = "| method | " + " | ".join(titles.get(r, r) for r in rigs) + " |" + "".join(f" {title} |" for title, _ in extra)
+    lines = [head, "|" + "---|" * (len(rigs) + 1 + len(extra))]
     for m in methods:
         parts = []
         for r in rigs:
@@ -287,8 +330,8 @@ def markdown_table(rows: Sequence[ResultRow], rig_order: Sequence[str], rig_titl
             if gap is not None and row["kind"] not in ("source", "oracle"):
                 text += f" ({plus_minus(gap, _half(row, 'gap_recovered'), percent=True)})"
             parts.append(text)
-        if mean_gap:
-            g = mean_gap.get(m)
+        for _, gaps in extra:
+            g = gaps.get(m)
             parts.append("" if g is None or kind_of[m] in ("source", "oracle") else plus_minus(g["mean"], g["half_width"], percent=True))
         lines.append(f"| {m} | " + " | ".join(parts) + " |")
     return "\n".join(lines)
