@@ -7,8 +7,10 @@
 # compact CVT (plugins/vrkit_cvt: vrkit's small CVT for CPUs, cross-view attention at strides 8
 # and 16, trained from scratch with pitch_sweep's batch and step count and its own learning rate,
 # chosen on the validation split below). The prepared frames, Worldsheet fits and transforms are
-# the same work as LSS's, so running both recipes into one folder (--out runs/paper_table1)
-# renders and fits once.
+# the same work as LSS's: give both runs one stage store and they render and fit once, each
+# writing its own report:
+#
+#   vrkit run recipes/paper_table1_cvt.yaml --set outputs.stages=runs/paper_table1/stages
 
 include: paper_table1_common.yaml
 name: paper_table1_cvt

@@ -148,6 +148,22 @@ def test_changing_training_reruns_only_what_depends_on_it(recipe_file, tmp_path)
     assert not any(s.startswith(("prepare/", "transform/", "fit/")) for s in summary["ran"])
 
 
+def test_two_recipes_share_one_stage_store_and_keep_their_reports_apart(recipe_file, tmp_path):
+    # As paper_table1 and paper_table1_cvt: the same data, fits and transforms, another model.
+    shared = tmp_path / "shared" / "stages"
+    first, plan = run(recipe_file, tmp_path / "a", [*SMALL, f"outputs.stages={shared}"])
+    assert (shared).is_dir() and not (tmp_path / "a" / "stages").exists()
+    found = stage_folders(plan, tmp_path / "a", load(recipe_file, [*SMALL, f"outputs.stages={shared}"])[0])
+    assert all(found[s.id] is not None and found[s.id].is_relative_to(shared) for s in plan if s.kind != "report")
+    other = [*SMALL, f"outputs.stages={shared}", "name=other", "model.options.channels=6"]
+    second, other_plan = run(recipe_file, tmp_path / "b", other)
+    common = {s.id for s in other_plan if s.kind != "report" and plan[s.id].key == s.key}
+    assert common and {s.split("/")[0] for s in common} >= {"prepare", "fit", "transform"}
+    assert set(second["reused"]) == common and not any(s.startswith(("prepare/", "fit/", "transform/")) for s in second["ran"])
+    assert json.loads((tmp_path / "a" / "results.json").read_text())["recipe"] == "r"
+    assert json.loads((tmp_path / "b" / "results.json").read_text())["recipe"] == "other"
+
+
 def test_an_interrupted_run_resumes_and_keeps_finished_stages(recipe_file, tmp_path, monkeypatch):
     out = tmp_path / "out"
     real = stage_mod.RUNNERS["train"]

@@ -367,7 +367,9 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
     _check_steps(cfg, experiments, checkpoint, ctx)
     _check_trainer(cfg["trainer"], ctx)
     trainer, fit_trainer = resolve_precision(cfg["trainer"], model.cls)
-    outputs = OutputsSpec(dir=Path(cfg["outputs"]["dir"]), **{k: v for k, v in cfg["outputs"].items() if k != "dir"})
+    stages = cfg["outputs"].get("stages")
+    outputs = OutputsSpec(dir=Path(cfg["outputs"]["dir"]), stages=None if stages is None else Path(stages),
+                          **{k: v for k, v in cfg["outputs"].items() if k not in ("dir", "stages")})
     seeds = _seeds(cfg, ctx)
     return Recipe(
         name=cfg["name"],

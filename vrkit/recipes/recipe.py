@@ -186,9 +186,13 @@ class OutputsSpec:
     plots: bool = True
     html: bool = True
     examples: int = 4
+    #: The stage store; None: ``<dir>/stages``. Two recipes pointed at one store share the stages
+    #: they have in common (same keys) and keep their reports apart.
+    stages: Path | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {"dir": str(self.dir), "plots": self.plots, "html": self.html, "examples": self.examples}
+        return {"dir": str(self.dir), "plots": self.plots, "html": self.html, "examples": self.examples,
+                "stages": None if self.stages is None else str(self.stages)}
 
 
 @dataclass(frozen=True)

@@ -633,6 +633,9 @@ RECIPE = Section(
                     "plots": Field(Bool(), True, "write IoU-versus-delta plots"),
                     "html": Field(Bool(), True, "write a self-contained report.html"),
                     "examples": Field(Int(min=0), 4, "example pictures per rig in the report"),
+                    "stages": Field(Str(), None, "folder of the stage outputs (default: <dir>/stages); runs of two "
+                                    "recipes with one stages folder share the stages they have in common (prepared "
+                                    "frames, fits, transforms) and write their reports apart"),
                 }
             ),
             {},

@@ -46,9 +46,15 @@ class RunSummary(dict):
         return 0
 
 
-def stage_folders(plan: Plan, out_dir: str | os.PathLike) -> dict[str, Path | None]:
-    """Stage id -> its finished output folder (None when not done yet)."""
-    store = StageStore(Path(out_dir) / STAGES_DIR)
+def stages_dir(recipe: Recipe | None, out_dir: str | os.PathLike) -> Path:
+    """Where a run's stage outputs live: the recipe's ``outputs.stages``, else ``<out_dir>/stages``."""
+    shared = getattr(getattr(recipe, "outputs", None), "stages", None)
+    return Path(shared) if shared is not None else Path(out_dir) / STAGES_DIR
+
+
+def stage_folders(plan: Plan, out_dir: str | os.PathLike, recipe: Recipe | None = None) -> dict[str, Path | None]:
+    """Stage id -> its finished output folder (None when not done yet), in ``recipe``'s stage store."""
+    store = StageStore(stages_dir(recipe, out_dir))
     return {s.id: store.find(s.key, s.kind) for s in plan}
 
 
@@ -93,7 +99,8 @@ def execute(
     Args:
         plan: from :func:`vrkit.recipes.build_plan` (possibly ``select``-ed with ``--only``).
         recipe: the validated recipe the plan was built from.
-        out_dir: the run folder: stage outputs under ``stages/``, the report files at the top.
+        out_dir: the run folder: the report files at the top, stage outputs under ``stages/``
+            (or in the recipe's ``outputs.stages``, which other runs may share).
         quiet: no progress lines (Lightning's bar shows on a terminal only, unless
             ``trainer.enable_progress_bar`` says otherwise).
         stream: where progress goes (default stderr).
@@ -112,7 +119,7 @@ def execute(
     out = Path(out_dir)
     jobs = default_jobs() if jobs is None else jobs  # a bad $VRKIT_JOBS is refused before anything is written
     _check_run_folder(out)
-    store = StageStore(out / STAGES_DIR)
+    store = StageStore(stages_dir(recipe, out))
     store.clean_stale()
     folders: dict[str, Path] = {}
     todo: list[Stage] = []
@@ -141,7 +148,7 @@ def execute(
             found = store.find(key)
             if found is None:
                 raise ConfigError(
-                    f"stage {stage.id!r} needs {dep!r}, which is not finished in {out}; run it first "
+                    f"stage {stage.id!r} needs {dep!r}, which is not finished in {stages_dir(recipe, out)}; run it first "
                     f"(--only {dep!r}) or add --with-deps"
                 )
             folders[dep] = found
@@ -149,7 +156,7 @@ def execute(
     _check_writable(out)  # only now: a refused --only must leave no empty output folder behind
     progress = Progress([s.kind for s in todo], stream=stream, quiet=quiet)
     if reused and not quiet:
-        progress._print(f"{len(reused)} of {len(plan)} stages already done in {out / STAGES_DIR}; {len(todo)} to run")
+        progress._print(f"{len(reused)} of {len(plan)} stages already done in {stages_dir(recipe, out)}; {len(todo)} to run")
     ran: list[str] = []
     adapters: dict[str, Any] = {}  # one instance of each data set for the whole run
     t0 = time.perf_counter()
