@@ -164,6 +164,18 @@ def test_two_recipes_share_one_stage_store_and_keep_their_reports_apart(recipe_f
     assert json.loads((tmp_path / "b" / "results.json").read_text())["recipe"] == "other"
 
 
+def test_a_fit_draws_no_progress_bar_into_a_log_unless_the_recipe_asks(recipe_file, tmp_path, monkeypatch):
+    seen = []
+    monkeypatch.setattr(FittedSynthesizer, "fit", lambda self, frames, trainer=None: seen.append(dict(trainer)) or setattr(self, "mean", torch.tensor(0.5)))
+    plain = tmp_path / "plain.yaml"
+    plain.write_text(RECIPE.replace("trainer: {enable_progress_bar: false, accelerator: cpu}", "trainer: {accelerator: cpu}"))
+    for interactive, path, expected in ((False, plain, False), (True, plain, True), (True, recipe_file, False)):
+        monkeypatch.setattr(stage_mod, "_interactive", lambda v=interactive: v)
+        recipe, plan = load(path, SMALL)
+        execute(plan.select([s.id for s in plan if s.kind == "fit"], with_deps=True), recipe, tmp_path / f"out{len(seen)}", quiet=True)
+        assert seen[-1]["enable_progress_bar"] is expected
+
+
 def test_an_interrupted_run_resumes_and_keeps_finished_stages(recipe_file, tmp_path, monkeypatch):
     out = tmp_path / "out"
     real = stage_mod.RUNNERS["train"]

@@ -209,8 +209,10 @@ def run_fit(ctx: StageContext) -> dict[str, Any]:
     # Initialisation and batch order follow the stage's seed, whatever ran before in this process.
     L.seed_everything(ctx.seed, workers=True, verbose=False)
     synth = ref.create()
+    # As for BEV training: no progress bar into a log file unless the recipe asks for one.
+    trainer = {"enable_progress_bar": _interactive(), **ctx.recipe.fit_trainer}
     with quiet_lightning():
-        synth.fit(frames, trainer=dict(ctx.recipe.fit_trainer))
+        synth.fit(frames, trainer=trainer)
     torch.save(synth.state_dict(), ctx.out / SYNTH_FILE)
     return {"frames": len(frames)}
 
