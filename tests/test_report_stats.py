@@ -117,6 +117,11 @@ def test_total_gap_weighs_each_target_by_its_gap():
     assert (total["ci_low"], total["ci_high"]) == pytest.approx((s["ci_low"], s["ci_high"]))
     # per-target shares: seed 0 (0.8 - 1.5) / 2 = -0.35, seed 1 (0.8 + 1.5) / 2 = 1.15
     assert mean["per_seed"] == pytest.approx({0: -0.35, 1: 1.15})
+    # The mean gap covers the same targets on every seed: where one seed has no gap ("b" within
+    # MIN_GAP of its source), "b" leaves every seed's mean, not just that seed's.
+    no_gap = [{**r, "iou": 0.305} if (r["seed"], r["kind"], r["rig"]) == (1, "oracle", "b") else r for r in rows]
+    narrowed = mean_gaps(make_rows([(_info(r["kind"], r["kind"], r["rig"], r["seed"]), {"iou": r["iou"]}) for r in no_gap], ["a", "b"]), ["a", "b"])
+    assert narrowed["nvs"]["targets"] == 1 and narrowed["nvs"]["per_seed"] == pytest.approx({0: 0.8, 1: 0.8})
     # a seed missing the method on one target does not count
     partial = [r for r in rows if not (r["seed"] == 1 and r["kind"] == "nvs" and r["rig"] == "b")]
     assert total_gaps(partial, ["a", "b"])["nvs"]["per_seed"] == pytest.approx({0: 0.13 / 0.22})

@@ -390,8 +390,8 @@ def _train_lines(meta: dict) -> list[str]:
 
 
 #: What the two gap columns over the targets are (vrkit.report.tables explains why there are two).
-_GAP_COLUMNS = (" Mean gap: the per-target shares averaged over the targets (a target with a small gap weighs as "
-                "much as one with a large gap). Total gap: the share of the gap summed over the targets, "
+_GAP_COLUMNS = (" Mean gap: the per-target shares averaged over the targets where every seed has a gap (a target "
+                "with a small gap weighs as much as one with a large gap). Total gap: the share of the gap summed over the targets, "
                 "sum(IoU - IoU_source) / sum(IoU_oracle - IoU_source), which weighs each target by its gap.")
 
 

@@ -179,8 +179,9 @@ def _half(row: ResultRow, name: str) -> float | None:
 def mean_gaps(rows: Sequence[ResultRow], targets: Sequence[str]) -> dict[str, dict[str, Any]]:
     """Per method: the gap recovered averaged over ``targets``, computed per seed, then summarised.
 
-    A seed counts for a method when the method has a gap on every target where the source and
-    oracle gap is defined for that seed (the same targets for every method of that seed).
+    The average is over the targets whose source-to-oracle gap is defined (at least
+    :data:`MIN_GAP`) on every seed, so each seed's mean covers the same targets; a seed counts
+    for a method when the method has a gap on each of them.
     Returns ``{method: {"per_seed": {seed: mean}, "targets": k, **summarize(...)}}``.
     """
     by: dict[str, dict[int, dict[str, float | None]]] = {}
@@ -189,18 +190,19 @@ def mean_gaps(rows: Sequence[ResultRow], targets: Sequence[str]) -> dict[str, di
             by.setdefault(r["method"], {}).setdefault(r["seed"], {})[r["rig"]] = r.get("gap_recovered")
     defined: dict[int, set[str]] = {}
     for r in rows:  # targets with a defined gap per seed, from the source rows (gap 0 there)
-        if r["kind"] == "source" and r.get("split", "test") == "test" and r["rig"] in targets and r.get("gap_recovered") is not None:
-            defined.setdefault(r["seed"], set()).add(r["rig"])
+        if r["kind"] == "source" and r.get("split", "test") == "test" and r["rig"] in targets:
+            defined.setdefault(r["seed"], set())
+            if r.get("gap_recovered") is not None:
+                defined[r["seed"]].add(r["rig"])
+    need = set.intersection(*defined.values()) if defined else set()
     out = {}
     for method, seeds in by.items():
         per_seed = {}
         for seed, gaps in seeds.items():
-            need = defined.get(seed, set())
             if need and all(gaps.get(t) is not None for t in need):
                 per_seed[seed] = math.fsum(gaps[t] for t in need) / len(need)
         if per_seed:
-            k = len(defined[next(iter(per_seed))])
-            out[method] = {"per_seed": per_seed, "targets": k, **summarize(list(per_seed.values()))}
+            out[method] = {"per_seed": per_seed, "targets": len(need), **summarize(list(per_seed.values()))}
     return out
 
 
