@@ -122,6 +122,9 @@ def test_total_gap_weighs_each_target_by_its_gap():
     no_gap = [{**r, "iou": 0.305} if (r["seed"], r["kind"], r["rig"]) == (1, "oracle", "b") else r for r in rows]
     narrowed = mean_gaps(make_rows([(_info(r["kind"], r["kind"], r["rig"], r["seed"]), {"iou": r["iou"]}) for r in no_gap], ["a", "b"]), ["a", "b"])
     assert narrowed["nvs"]["targets"] == 1 and narrowed["nvs"]["per_seed"] == pytest.approx({0: 0.8, 1: 0.8})
+    # ... and so does the total gap: without seed 1's oracle on "b", "b" leaves both seeds' totals.
+    no_oracle = [r for r in rows if (r["seed"], r["kind"], r["rig"]) != (1, "oracle", "b")]
+    assert total_gaps(no_oracle, ["a", "b"])["nvs"]["per_seed"] == pytest.approx({0: 0.8, 1: 0.8})
     # a seed missing the method on one target does not count
     partial = [r for r in rows if not (r["seed"] == 1 and r["kind"] == "nvs" and r["rig"] == "b")]
     assert total_gaps(partial, ["a", "b"])["nvs"]["per_seed"] == pytest.approx({0: 0.13 / 0.22})

@@ -210,19 +210,21 @@ def total_gaps(rows: Sequence[ResultRow], targets: Sequence[str]) -> dict[str, d
     """Per method: the share of the source-to-oracle gap summed over ``targets``, per seed, then summarised.
 
     For one seed it is ``sum_t (IoU_t - IoU_source_t) / sum_t (IoU_oracle_t - IoU_source_t)`` over
-    the targets where that seed has a source and an oracle IoU; a seed counts for a method when the
-    method has every one of them, and when the summed gap is at least :data:`MIN_GAP`. Returns
-    the shape of :func:`mean_gaps`.
+    the targets where every seed has a source and an oracle IoU (so each seed's share covers the
+    same targets); a seed counts for a method when the method has every one of them, and when
+    the summed gap is at least :data:`MIN_GAP`. Returns the shape of :func:`mean_gaps`.
     """
     def test_iou(kind: str) -> dict[tuple[int, str], float]:
         return {(r["seed"], r["rig"]): r["iou"] for r in rows
                 if r["kind"] == kind and r.get("split", "test") == "test" and r["rig"] in targets}
 
     source, oracle = test_iou("source"), test_iou("oracle")
-    need: dict[int, list[str]] = {}
+    both: dict[int, set[str]] = {}
     for seed, rig in source:
+        both.setdefault(seed, set())
         if (seed, rig) in oracle:
-            need.setdefault(seed, []).append(rig)
+            both[seed].add(rig)
+    need = sorted(set.intersection(*both.values())) if both else []
     by: dict[str, dict[int, dict[str, float]]] = {}
     for r in rows:
         if r.get("split", "test") == "test" and r["rig"] in targets and r["kind"] not in ("source", "oracle"):
@@ -231,12 +233,13 @@ def total_gaps(rows: Sequence[ResultRow], targets: Sequence[str]) -> dict[str, d
     for method, seeds in by.items():
         per_seed = {}
         for seed, iou in seeds.items():
-            rigs = need.get(seed, [])
-            gap = math.fsum(oracle[seed, t] - source[seed, t] for t in rigs)
-            if rigs and all(t in iou for t in rigs) and gap >= MIN_GAP:
-                per_seed[seed] = math.fsum(iou[t] - source[seed, t] for t in rigs) / gap
+            if seed not in both:
+                continue
+            gap = math.fsum(oracle[seed, t] - source[seed, t] for t in need)
+            if need and all(t in iou for t in need) and gap >= MIN_GAP:
+                per_seed[seed] = math.fsum(iou[t] - source[seed, t] for t in need) / gap
         if per_seed:
-            out[method] = {"per_seed": per_seed, "targets": len(need[next(iter(per_seed))]), **summarize(list(per_seed.values()))}
+            out[method] = {"per_seed": per_seed, "targets": len(need), **summarize(list(per_seed.values()))}
     return out
 
 
