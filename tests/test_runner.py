@@ -162,6 +162,14 @@ def test_two_recipes_share_one_stage_store_and_keep_their_reports_apart(recipe_f
     assert set(second["reused"]) == common and not any(s.startswith(("prepare/", "fit/", "transform/")) for s in second["ran"])
     assert json.loads((tmp_path / "a" / "results.json").read_text())["recipe"] == "r"
     assert json.loads((tmp_path / "b" / "results.json").read_text())["recipe"] == "other"
+    # a stages folder that holds someone's files is refused, as a run folder is, before anything is written
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "todo.txt").write_text("mine")
+    with pytest.raises(ConfigError) as info:
+        run(recipe_file, tmp_path / "c", [*SMALL, f"outputs.stages={tmp_path / 'notes'}"])
+    assert str(info.value) == (f"outputs.stages: stage folder {tmp_path / 'notes'} holds files vrkit did not write ('todo.txt'); "
+                               "use an empty folder or an earlier run's stages folder")
+    assert sorted(p.name for p in (tmp_path / "notes").iterdir()) == ["todo.txt"] and not (tmp_path / "c").exists()
 
 
 def test_a_fit_draws_no_progress_bar_into_a_log_unless_the_recipe_asks(recipe_file, tmp_path, monkeypatch):

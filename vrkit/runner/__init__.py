@@ -30,8 +30,9 @@ from typing import Any, Sequence
 
 from vrkit.errors import ConfigError, PluginFailure, VrkitError
 from vrkit.recipes import Plan, Recipe, Stage
+from vrkit.recipes.plan import STAGE_KINDS
 from vrkit.runner.progress import Progress, format_seconds
-from vrkit.runner.store import OutputError, StageStore, os_error
+from vrkit.runner.store import LOCKS, OutputError, StageStore, os_error
 from vrkit.runner.stages import RUNNERS, StageContext
 
 __all__ = ["execute", "StageStore", "OutputError", "stage_folders", "RunSummary"]
@@ -72,6 +73,17 @@ def _check_run_folder(out: Path) -> None:
         shown = ", ".join(repr(n) for n in foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
         raise ConfigError(f"output folder {out} holds files vrkit did not write ({shown}); use an empty folder or "
                           "an earlier run's folder", key="outputs.dir")
+
+
+def _check_stage_folder(stages: Path) -> None:
+    """Refuse a shared ``outputs.stages`` folder that holds anything but stage outputs."""
+    if not stages.is_dir():
+        return
+    foreign = sorted(p.name for p in stages.iterdir() if p.name not in STAGE_KINDS and p.name != LOCKS)
+    if foreign:
+        shown = ", ".join(repr(n) for n in foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
+        raise ConfigError(f"stage folder {stages} holds files vrkit did not write ({shown}); use an empty folder or "
+                          "an earlier run's stages folder", key="outputs.stages")
 
 
 def _check_writable(out: Path) -> None:
@@ -119,6 +131,7 @@ def execute(
     out = Path(out_dir)
     jobs = default_jobs() if jobs is None else jobs  # a bad $VRKIT_JOBS is refused before anything is written
     _check_run_folder(out)
+    _check_stage_folder(stages_dir(recipe, out))
     store = StageStore(stages_dir(recipe, out))
     store.clean_stale()
     folders: dict[str, Path] = {}
