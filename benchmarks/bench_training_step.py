@@ -1,6 +1,7 @@
 """Where one training step goes: data loading, image encoder, pooling, BEV encoder, loss, optimiser.
 
-The step is the one ``vrkit run`` trains: the recipe's source train stage, built by
+The step is the one ``vrkit run`` trains: the recipe's source train stage (or, with
+``--experiment extrinsic_aug``, the extrinsic-augmentation one), built by
 ``vrkit.runner.stages.training_setup`` (same dataset, loader, model and loss), on frames the
 runner prepares (fewer training scenes than the recipe, which changes no per-step cost). Each
 part of the LSS step is timed forward and backward on its own: the graph is cut between the
@@ -12,7 +13,7 @@ times ``torch.compile`` of the model: the first (compiling) step, the steady ste
 the compile time is paid back within the recipe's step count.
 
 Run: ``.venv/bin/python benchmarks/bench_training_step.py [--recipe recipes/pitch_sweep.yaml]
-[--steps 20] [--rounds 3] [--compile]``
+[--experiment source|extrinsic_aug] [--steps 20] [--rounds 3] [--compile]``
 """
 
 from __future__ import annotations
@@ -35,8 +36,8 @@ from vrkit.runner.stages import StageContext, training_setup
 PARTS = ("data", "image encoder", "pooling", "BEV encoder", "loss", "optimiser")
 
 
-def prepared_setup(recipe_path: str, out: Path, scenes: int):
-    overrides = ["experiments=[{kind: source}]", "rigs.sweeps=[]", "rigs.targets=[]", f"data.options.scenes.train={scenes}",
+def prepared_setup(recipe_path: str, out: Path, scenes: int, experiment: str = "source"):
+    overrides = [f"experiments=[{{kind: {experiment}}}]", "rigs.sweeps=[]", "rigs.targets=[]", f"data.options.scenes.train={scenes}",
                  "outputs.plots=false", "outputs.html=false", "outputs.examples=0", "trainer.enable_progress_bar=false"]
     recipe = load_recipe(recipe_path, overrides)
     plan = build_plan(recipe)
@@ -188,6 +189,8 @@ def _fmt(ms: list[float]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--recipe", default="recipes/pitch_sweep.yaml")
+    parser.add_argument("--experiment", choices=("source", "extrinsic_aug"), default="source",
+                        help="which train stage: extrinsic_aug re-rasterises rotated boxes and builds a pooling plan per sample")
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--scenes", type=int, default=8, help="training scenes rendered for the benchmark")
     parser.add_argument("--out", default="runs/bench_training_step")
@@ -195,7 +198,7 @@ def main() -> None:
     parser.add_argument("--compile", action="store_true", help="also time torch.compile")
     parser.add_argument("--compile-child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    recipe, ctx = prepared_setup(args.recipe, Path(args.out), args.scenes)
+    recipe, ctx = prepared_setup(args.recipe, Path(args.out), args.scenes, args.experiment)
     setup = training_setup(ctx)
     if args.compile_child:
         first, steady = compiled_steps(setup, setup.loader, args.steps + 1)
@@ -206,7 +209,7 @@ def main() -> None:
     sync = torch.cuda.synchronize if torch.cuda.is_available() else (lambda: None)
     b, steps = setup.spec.batch_size, recipe.train.max_steps
     size = tuple(setup.dataset[0]["images"].shape[-2:])
-    print(f"{args.recipe}: source train stage, batch {b}, images {size[1]}x{size[0]}, {len(setup.dataset)} frames, "
+    print(f"{args.recipe}: {args.experiment} train stage, batch {b}, images {size[1]}x{size[0]}, {len(setup.dataset)} frames, "
           f"threads {torch.get_num_threads()}, loader workers {setup.spec.num_workers}, "
           f"precision {setup.trainer_options.get('precision')}")
     torch.manual_seed(0)
@@ -225,7 +228,7 @@ def main() -> None:
     if args.compile:
         # In a child process: in this torch build the compiled step can die of a signal, which
         # must be reported, not end the benchmark.
-        cmd = [sys.executable, __file__, "--recipe", args.recipe, "--steps", str(args.steps), "--scenes", str(args.scenes),
+        cmd = [sys.executable, __file__, "--recipe", args.recipe, "--experiment", args.experiment, "--steps", str(args.steps), "--scenes", str(args.scenes),
                "--out", args.out, "--compile-child"]
         child = subprocess.run(cmd, capture_output=True, text=True)
         lines = [ln for ln in child.stdout.splitlines() if ln.startswith("{")]
