@@ -26,7 +26,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 from vrkit.errors import ConfigError, PluginFailure, VrkitError
 from vrkit.recipes import Plan, Recipe, Stage
@@ -63,27 +63,27 @@ def stage_folders(plan: Plan, out_dir: str | os.PathLike, recipe: Recipe | None 
 RUN_FOLDER_ENTRIES = {STAGES_DIR, "logs", "plots", "examples", "results.csv", "results.json", "report.md", "report.html"}
 
 
-def _check_run_folder(out: Path) -> None:
-    """Refuse an output folder that holds files vrkit did not write (``--out /``, a home folder)."""
-    if not out.is_dir():
+def _refuse_foreign(folder: Path, vrkits: Callable[[str], bool], what: str, earlier: str, key: str) -> None:
+    """Refuse ``folder`` when it holds an entry whose name ``vrkits`` does not claim for vrkit."""
+    if not folder.is_dir():
         return
-    foreign = sorted(p.name for p in out.iterdir()
-                     if p.name not in RUN_FOLDER_ENTRIES and not (p.name.startswith(".") and p.name.endswith(".tmp")))
+    foreign = sorted(p.name for p in folder.iterdir() if not vrkits(p.name))
     if foreign:
         shown = ", ".join(repr(n) for n in foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
-        raise ConfigError(f"output folder {out} holds files vrkit did not write ({shown}); use an empty folder or "
-                          "an earlier run's folder", key="outputs.dir")
+        raise ConfigError(f"{what} {folder} holds files vrkit did not write ({shown}); use an empty folder or "
+                          f"{earlier}", key=key)
+
+
+def _check_run_folder(out: Path) -> None:
+    """Refuse an output folder that holds files vrkit did not write (``--out /``, a home folder)."""
+    _refuse_foreign(out, lambda name: name in RUN_FOLDER_ENTRIES or (name.startswith(".") and name.endswith(".tmp")),
+                    "output folder", "an earlier run's folder", "outputs.dir")
 
 
 def _check_stage_folder(stages: Path) -> None:
-    """Refuse a shared ``outputs.stages`` folder that holds anything but stage outputs."""
-    if not stages.is_dir():
-        return
-    foreign = sorted(p.name for p in stages.iterdir() if p.name not in STAGE_KINDS and p.name != LOCKS)
-    if foreign:
-        shown = ", ".join(repr(n) for n in foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
-        raise ConfigError(f"stage folder {stages} holds files vrkit did not write ({shown}); use an empty folder or "
-                          "an earlier run's stages folder", key="outputs.stages")
+    """Refuse a stages folder (``outputs.stages``, which runs may share) that holds anything but stage outputs."""
+    _refuse_foreign(stages, lambda name: name in STAGE_KINDS or name == LOCKS,
+                    "stage folder", "an earlier run's stages folder", "outputs.stages")
 
 
 def _check_writable(out: Path) -> None:
@@ -131,8 +131,9 @@ def execute(
     out = Path(out_dir)
     jobs = default_jobs() if jobs is None else jobs  # a bad $VRKIT_JOBS is refused before anything is written
     _check_run_folder(out)
-    _check_stage_folder(stages_dir(recipe, out))
-    store = StageStore(stages_dir(recipe, out))
+    stages = stages_dir(recipe, out)
+    _check_stage_folder(stages)
+    store = StageStore(stages)
     store.clean_stale()
     folders: dict[str, Path] = {}
     todo: list[Stage] = []
@@ -161,7 +162,7 @@ def execute(
             found = store.find(key)
             if found is None:
                 raise ConfigError(
-                    f"stage {stage.id!r} needs {dep!r}, which is not finished in {stages_dir(recipe, out)}; run it first "
+                    f"stage {stage.id!r} needs {dep!r}, which is not finished in {stages}; run it first "
                     f"(--only {dep!r}) or add --with-deps"
                 )
             folders[dep] = found
@@ -169,7 +170,7 @@ def execute(
     _check_writable(out)  # only now: a refused --only must leave no empty output folder behind
     progress = Progress([s.kind for s in todo], stream=stream, quiet=quiet)
     if reused and not quiet:
-        progress._print(f"{len(reused)} of {len(plan)} stages already done in {stages_dir(recipe, out)}; {len(todo)} to run")
+        progress._print(f"{len(reused)} of {len(plan)} stages already done in {stages}; {len(todo)} to run")
     ran: list[str] = []
     adapters: dict[str, Any] = {}  # one instance of each data set for the whole run
     t0 = time.perf_counter()
