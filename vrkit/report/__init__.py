@@ -230,8 +230,9 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
     for name, data in nvs.items():
         _write(out / "examples" / f"nvs_{name}.png", data)
 
-    tables = {"main": markdown_table(shown, rig_order, mean_gap=study["mean_gap"] if _has_gap(shown) else None,
-                                   total_gap=study["total_gap"] if _has_gap(shown) else None),
+    gap_columns = _has_gap(shown)
+    tables = {"main": markdown_table(shown, rig_order, mean_gap=study["mean_gap"] if gap_columns else None,
+                                   total_gap=study["total_gap"] if gap_columns else None),
               "fractions": markdown_table(study["fraction_rows"], rig_order) if study["fraction_rows"] else "",
               "choice": _choice_table(study["fraction_choice"]),
               "comparisons": _comparison_table(study["comparisons"])}

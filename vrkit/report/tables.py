@@ -176,6 +176,36 @@ def _half(row: ResultRow, name: str) -> float | None:
     return None if lo is None or hi is None else (hi - lo) / 2
 
 
+def _test_rows(rows: Sequence[ResultRow], targets: Sequence[str]) -> list[ResultRow]:
+    return [r for r in rows if r.get("split", "test") == "test" and r["rig"] in targets]
+
+
+def _by_method_and_seed(rows: Sequence[ResultRow], field: str) -> dict[str, dict[int, dict[str, Any]]]:
+    """``{method: {seed: {rig: row[field]}}}`` of the compared methods (not source, not oracle)."""
+    by: dict[str, dict[int, dict[str, Any]]] = {}
+    for r in rows:
+        if r["kind"] not in ("source", "oracle"):
+            by.setdefault(r["method"], {}).setdefault(r["seed"], {})[r["rig"]] = r.get(field)
+    return by
+
+
+def _on_every_seed(rows: Sequence[ResultRow], usable) -> tuple[set[int], list[str]]:
+    """The seeds with source rows, and the targets whose source row is ``usable`` on every one of
+    them: a summary over targets must cover the same targets on each seed to be summarised."""
+    usable_by_seed: dict[int, set[str]] = {}
+    for r in rows:
+        if r["kind"] == "source":
+            usable_by_seed.setdefault(r["seed"], set())
+            if usable(r):
+                usable_by_seed[r["seed"]].add(r["rig"])
+    common = set.intersection(*usable_by_seed.values()) if usable_by_seed else set()
+    return set(usable_by_seed), sorted(common)
+
+
+def _summaries(per_seed: Mapping[str, dict[int, float]], targets: int) -> dict[str, dict[str, Any]]:
+    return {m: {"per_seed": v, "targets": targets, **summarize(list(v.values()))} for m, v in per_seed.items() if v}
+
+
 def mean_gaps(rows: Sequence[ResultRow], targets: Sequence[str]) -> dict[str, dict[str, Any]]:
     """Per method: the gap recovered averaged over ``targets``, computed per seed, then summarised.
 
@@ -184,26 +214,14 @@ def mean_gaps(rows: Sequence[ResultRow], targets: Sequence[str]) -> dict[str, di
     for a method when the method has a gap on each of them.
     Returns ``{method: {"per_seed": {seed: mean}, "targets": k, **summarize(...)}}``.
     """
-    by: dict[str, dict[int, dict[str, float | None]]] = {}
-    for r in rows:
-        if r.get("split", "test") == "test" and r["rig"] in targets and r["kind"] not in ("source", "oracle"):
-            by.setdefault(r["method"], {}).setdefault(r["seed"], {})[r["rig"]] = r.get("gap_recovered")
-    defined: dict[int, set[str]] = {}
-    for r in rows:  # targets with a defined gap per seed, from the source rows (gap 0 there)
-        if r["kind"] == "source" and r.get("split", "test") == "test" and r["rig"] in targets:
-            defined.setdefault(r["seed"], set())
-            if r.get("gap_recovered") is not None:
-                defined[r["seed"]].add(r["rig"])
-    need = set.intersection(*defined.values()) if defined else set()
-    out = {}
-    for method, seeds in by.items():
-        per_seed = {}
-        for seed, gaps in seeds.items():
-            if need and all(gaps.get(t) is not None for t in need):
-                per_seed[seed] = math.fsum(gaps[t] for t in need) / len(need)
-        if per_seed:
-            out[method] = {"per_seed": per_seed, "targets": len(need), **summarize(list(per_seed.values()))}
-    return out
+    rows = _test_rows(rows, targets)
+    _, need = _on_every_seed(rows, lambda r: r.get("gap_recovered") is not None)  # gap 0 on a source row where defined
+    per_seed = {
+        method: {seed: math.fsum(gaps[t] for t in need) / len(need)
+                 for seed, gaps in seeds.items() if need and all(gaps.get(t) is not None for t in need)}
+        for method, seeds in _by_method_and_seed(rows, "gap_recovered").items()
+    }
+    return _summaries(per_seed, len(need))
 
 
 def total_gaps(rows: Sequence[ResultRow], targets: Sequence[str]) -> dict[str, dict[str, Any]]:
@@ -214,33 +232,20 @@ def total_gaps(rows: Sequence[ResultRow], targets: Sequence[str]) -> dict[str, d
     same targets); a seed counts for a method when the method has every one of them, and when
     the summed gap is at least :data:`MIN_GAP`. Returns the shape of :func:`mean_gaps`.
     """
-    def test_iou(kind: str) -> dict[tuple[int, str], float]:
-        return {(r["seed"], r["rig"]): r["iou"] for r in rows
-                if r["kind"] == kind and r.get("split", "test") == "test" and r["rig"] in targets}
+    rows = _test_rows(rows, targets)
+    source = {(r["seed"], r["rig"]): r["iou"] for r in rows if r["kind"] == "source"}
+    oracle = {(r["seed"], r["rig"]): r["iou"] for r in rows if r["kind"] == "oracle"}
+    seeds_with_source, need = _on_every_seed(rows, lambda r: (r["seed"], r["rig"]) in oracle)
 
-    source, oracle = test_iou("source"), test_iou("oracle")
-    both: dict[int, set[str]] = {}
-    for seed, rig in source:
-        both.setdefault(seed, set())
-        if (seed, rig) in oracle:
-            both[seed].add(rig)
-    need = sorted(set.intersection(*both.values())) if both else []
-    by: dict[str, dict[int, dict[str, float]]] = {}
-    for r in rows:
-        if r.get("split", "test") == "test" and r["rig"] in targets and r["kind"] not in ("source", "oracle"):
-            by.setdefault(r["method"], {}).setdefault(r["seed"], {})[r["rig"]] = r["iou"]
-    out = {}
-    for method, seeds in by.items():
-        per_seed = {}
-        for seed, iou in seeds.items():
-            if seed not in both:
-                continue
-            gap = math.fsum(oracle[seed, t] - source[seed, t] for t in need)
-            if need and all(t in iou for t in need) and gap >= MIN_GAP:
-                per_seed[seed] = math.fsum(iou[t] - source[seed, t] for t in need) / gap
-        if per_seed:
-            out[method] = {"per_seed": per_seed, "targets": len(need), **summarize(list(per_seed.values()))}
-    return out
+    def share(seed: int, iou: Mapping[str, float]) -> float | None:
+        if seed not in seeds_with_source or not need or not all(t in iou for t in need):
+            return None
+        gap = math.fsum(oracle[seed, t] - source[seed, t] for t in need)
+        return math.fsum(iou[t] - source[seed, t] for t in need) / gap if gap >= MIN_GAP else None
+
+    per_seed = {method: {seed: v for seed, iou in seeds.items() if (v := share(seed, iou)) is not None}
+                for method, seeds in _by_method_and_seed(rows, "iou").items()}
+    return _summaries(per_seed, len(need))
 
 
 def compare_methods(rows: Sequence[ResultRow], pairs: Sequence[tuple[str, str]]) -> list[dict[str, Any]]:
