@@ -19,6 +19,12 @@ cast towards ``scene.sun``. Their count is checked against the rays the renderer
 shadow test in one untimed render. Not counted as baseline rays (so they weigh on the render's
 side): the renderer's per-object visibility samples against single-object BVHs.
 
+Where the render's time goes: a further round of renders with vrkit's ``Intersector`` queries
+timed one by one splits each frame into time inside Embree (every query the renderer makes:
+primary, moving objects, shadows, visibility samples) and time outside it (ray set-up, cone
+tests, shading, texture, labels, visibility counts, boxes), so the ratio shows how much of the
+overhead is vrkit's own numpy work.
+
 The render and the raw calls take turns call by call, so a busy machine slows them alike; it prints
 the median and min-max over those rounds, the ratio render / raw (per round: median and range),
 and verdicts against the targets on a 2-core machine: >= 30 frames/s at 352x128, and
@@ -98,6 +104,52 @@ class RawEmbree:
         return self.rays32(p, np.broadcast_to(sun, p.shape))
 
 
+class EmbreeClock:
+    """Wall time spent inside vrkit's ray queries while active (the Intersector methods wrapped)."""
+
+    METHODS = ("first_f32", "occluded_f32", "first", "occluded", "first_index")
+
+    def __init__(self) -> None:
+        from vrkit.render.raycast import Intersector
+
+        self.cls, self.seconds, self.calls = Intersector, 0.0, 0
+        self.saved = {name: getattr(Intersector, name) for name in self.METHODS}
+
+    def __enter__(self) -> "EmbreeClock":
+        for name, fn in self.saved.items():
+            setattr(self.cls, name, self._timed(fn))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for name, fn in self.saved.items():
+            setattr(self.cls, name, fn)
+
+    def _timed(self, fn):
+        def wrapper(*args, **kw):
+            t = time.perf_counter()
+            try:
+                return fn(*args, **kw)
+            finally:
+                self.seconds += time.perf_counter() - t
+                self.calls += 1
+        return wrapper
+
+
+def split_render(render, frames: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """Per frame: wall seconds inside vrkit's ray queries and outside them, and queries per frame."""
+    inside, outside, calls = [], [], 0
+    with EmbreeClock() as clock:
+        for _ in range(frames):
+            before, n = clock.seconds, clock.calls
+            t = time.perf_counter()
+            render()
+            total = time.perf_counter() - t
+            inside.append(clock.seconds - before)
+            outside.append(total - inside[-1])
+            calls += clock.calls - n
+    return np.array(inside), np.array(outside), calls / max(frames, 1)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=30, help="timed rounds per size")
@@ -158,6 +210,11 @@ def main() -> None:
         print(f"  render                  {_ms(render)}  {fps:6.1f} frames/s")
         print(f"  render with lidar       {_ms(lidar)}  {1 / np.median(lidar):6.1f} frames/s")
         print(f"  raw Embree, same rays   {_ms(rays)}  (primary {_ms(t['primary'])}, shadow {_ms(t['shadow'])})")
+        inside, outside, queries = split_render(lambda: render_arrays(renderer, rig, entry.time, ego, no_lidar), args.frames)
+        print(f"  render, inside Embree   {_ms(inside)}  ({queries:.0f} queries a frame; "
+              f"{np.median(inside) / np.median(rays):.2f}x the raw rays)")
+        print(f"  render, outside Embree  {_ms(outside)}  ({np.median(outside) / np.median(rays):.2f}x the raw rays: "
+              f"ray set-up, shading, labels, visibility, boxes)")
         verdict = f"target <= {TARGET_RATIO}x: {'met' if np.median(ratio) <= TARGET_RATIO else 'NOT met'}"
         if (w, h) == (352, 128):
             verdict += f"; target >= {TARGET_FPS:.0f} frames/s: {'met' if fps >= TARGET_FPS else 'NOT met'}"
