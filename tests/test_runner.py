@@ -448,6 +448,24 @@ def test_a_folder_holding_other_files_is_not_a_run_folder(recipe_file, tmp_path)
     assert sorted(p.name for p in home.iterdir()) == ["thesis.tex"]
 
 
+def test_a_file_is_neither_a_run_folder_nor_a_stage_store_and_nothing_is_written(recipe_file, tmp_path):
+    a_file = tmp_path / "results.txt"
+    a_file.write_text("mine")
+    with pytest.raises(ConfigError) as info:
+        run(recipe_file, a_file)
+    assert str(info.value) == (f"outputs.dir: output folder {a_file} is a file, not a folder; "
+                               "use an empty folder or an earlier run's folder")
+    out = tmp_path / "out"
+    with pytest.raises(ConfigError) as info:
+        run(recipe_file, out, [f"outputs.stages={a_file}"])
+    assert str(info.value) == (f"outputs.stages: stage folder {a_file} is a file, not a folder; "
+                               "use an empty folder or an earlier run's stages folder")
+    # a stage store that cannot be created is refused before the run folder is made
+    with pytest.raises(OutputError, match="cannot write"):
+        run(recipe_file, out, [f"outputs.stages={a_file / 'stages'}"])
+    assert a_file.read_text() == "mine" and not out.exists()
+
+
 def test_a_refused_only_leaves_no_output_folder(recipe_file, tmp_path):
     recipe, plan = load(recipe_file)
     out = tmp_path / "never"

@@ -64,7 +64,9 @@ RUN_FOLDER_ENTRIES = {STAGES_DIR, "logs", "plots", "examples", "results.csv", "r
 
 
 def _refuse_foreign(folder: Path, vrkits: Callable[[str], bool], what: str, earlier: str, key: str) -> None:
-    """Refuse ``folder`` when it holds an entry whose name ``vrkits`` does not claim for vrkit."""
+    """Refuse ``folder`` when it is a file, or holds an entry whose name ``vrkits`` does not claim for vrkit."""
+    if folder.exists() and not folder.is_dir():
+        raise ConfigError(f"{what} {folder} is a file, not a folder; use an empty folder or {earlier}", key=key)
     if not folder.is_dir():
         return
     foreign = sorted(p.name for p in folder.iterdir() if not vrkits(p.name))
@@ -167,7 +169,10 @@ def execute(
                 )
             folders[dep] = found
 
-    _check_writable(out)  # only now: a refused --only must leave no empty output folder behind
+    # Only now: a refused --only must leave no empty output folder behind. The stage store first:
+    # a shared one that cannot be written must not leave an empty run folder either.
+    _check_writable(stages)
+    _check_writable(out)
     progress = Progress([s.kind for s in todo], stream=stream, quiet=quiet)
     if reused and not quiet:
         progress._print(f"{len(reused)} of {len(plan)} stages already done in {stages}; {len(todo)} to run")
