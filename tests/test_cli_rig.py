@@ -68,7 +68,7 @@ def test_list(main, capsys):
         (["nuscenes_front", "--perturb", "pich=10"], "unknown perturbation 'pich' (did you mean 'pitch'?)"),
         (["nuscenes_front", "--perturb", "pitch=up"], "pitch: expected a number"),
         (["nuscenes_front", "--perturb", "pitch"], "expected NAME=VALUE"),
-        (["nuscenes_front", "--resize", "big"], "expected WIDTHxHEIGHT"),
+        (["nuscenes_front", "--resize", "big"], "--resize: expected WIDTHxHEIGHT"),
         (["nuscenes_frnt"], "did you mean 'nuscenes_front'"),
     ],
 )

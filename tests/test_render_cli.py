@@ -57,3 +57,34 @@ def test_frames_that_select_nothing_are_an_error_not_zero_frames_written(tmp_pat
     assert err[0].startswith("vrkit: error: --frames: --frames '500:600' selects no frame of the ")
     assert err[1] == "vrkit: error: SCENE: frames must be positive, got '-2'"
     assert not (tmp_path / "o").exists() and not (tmp_path / "p").exists()
+
+
+def test_an_output_folder_that_cannot_be_written_is_refused_before_any_work(tmp_path, capsys):
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("mine")
+    assert main(["render", "procedural:town=1", "--out", str(a_file)]) == 2
+    assert main(["export", "nuscenes", "toy:num_frames=2", "--out", str(a_file / "export")]) == 2
+    assert main(["nvs-eval", "--out", str(a_file)]) == 2  # before its fits, which take minutes
+    assert main(["render", "procedural:town=1", "--size", "0x36", "--out", str(tmp_path / "o")]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"vrkit: error: --out: {a_file} is a file, not a folder",
+        f"vrkit: error: --out: {a_file / 'export'} cannot be made: {a_file} is a file, not a folder",
+        f"vrkit: error: --out: {a_file} is a file, not a folder",
+        "vrkit: error: --size: expected WIDTHxHEIGHT with positive integers, got '0x36'",  # the flag typed, not --resize
+    ]
+    assert a_file.read_text() == "mine" and not (tmp_path / "o").exists()
+
+
+def test_an_operating_system_error_while_writing_is_one_line_and_exit_1(tmp_path, capsys, monkeypatch):
+    import vrkit.cli.render as render_cli
+
+    def full_disk(path, data):
+        raise OSError(28, "No space left on device", str(path))
+
+    monkeypatch.setattr(render_cli, "atomic_write_bytes", full_disk)
+    stage = write_example_stage(tmp_path / "s.usda")
+    out = tmp_path / "o"
+    assert main(["render", str(stage), "--frames", "0:1", "--size", "64x36", "--no-lidar", "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith(f"vrkit: error: {out / '0000'}") and err[-1].endswith(": No space left on device")
+    assert not any(line.startswith("Traceback") for line in err)

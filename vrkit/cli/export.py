@@ -75,6 +75,7 @@ def parse_plugin_spec(text: str, what: str) -> tuple[str, dict[str, Any]]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from vrkit.cli import check_output_folder
     from vrkit.cli.rig import parse_size
     from vrkit.registry import default_registry
     from vrkit.rig import load_rig
@@ -82,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
     registry = default_registry()
     format_name, format_options = parse_plugin_spec(args.format, "FORMAT")
     source_name, source_options = parse_plugin_spec(args.source, "SOURCE")
+    check_output_folder(args.out)
     if args.out.exists() and not args.force:
         raise ConfigError(f"output folder exists: {args.out} (use --force to replace it)", key="--out")
     exporter = registry.create("exporters", format_name, **format_options)

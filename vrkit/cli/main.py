@@ -36,7 +36,8 @@ def _command(argv: Sequence[str] | None) -> str | None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``vrkit`` console script. User errors print one line and exit 2."""
+    """Entry point of the ``vrkit`` console script. User errors print one line and exit 2; an
+    operating-system error (a file in the way, a full disk) prints one line and exits 1."""
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     try:
@@ -44,6 +45,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except VrkitError as err:
         print(f"vrkit: error: {err}", file=sys.stderr)
         return err.exit_code
+    except OSError as err:  # the file system refused: a path in the way, a full disk, permissions
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"vrkit: error: {where}{err.strerror or err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("vrkit: interrupted", file=sys.stderr)
         return 130

@@ -32,6 +32,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from vrkit.cache import atomic_write_bytes, atomic_write_text
+from vrkit.cli import check_output_folder
 from vrkit.cli.rig import parse_perturb, parse_size
 from vrkit.errors import ConfigError
 
@@ -271,6 +272,7 @@ def run(args: argparse.Namespace) -> int:
 
     from vrkit.registry import get_plugin
 
+    check_output_folder(args.out)  # before the fits, which take minutes
     methods = _methods(args.methods)
     size = parse_size(args.size)
     targets = {}

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from vrkit.cache import atomic_write_bytes, atomic_write_text
+from vrkit.cli import check_output_folder
 from vrkit.cli.rig import parse_perturb, parse_size
 from vrkit.errors import ConfigError
 from vrkit.registry import get_plugin
@@ -69,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
 
     from vrkit.data.bev import BEVGrid
 
+    check_output_folder(args.out)
     size = parse_size(args.size) if args.size else None
     if args.scene.startswith("procedural:"):
         data, frames_for, classes = _procedural(args.scene[len("procedural:"):], args.rig, size, not args.no_lidar)

@@ -40,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     rig = load_rig(args.rig, key="NAME_OR_FILE")
     if args.resize:
-        w, h = parse_size(args.resize)
+        w, h = parse_size(args.resize, "--resize")
         rig = rig.resized(w, h)
     if args.perturb:
         rig = rig.perturb(**parse_perturb(args.perturb))
@@ -69,17 +69,18 @@ def parse_perturb(text: str) -> dict[str, float]:
     return deltas_to_code(values, key="--perturb")
 
 
-def parse_size(text: str) -> tuple[int, int]:
+def parse_size(text: str, flag: str = "--size") -> tuple[int, int]:
+    """``WxH`` -> ``(W, H)``; errors name ``flag``, the option the user typed."""
     w, sep, h = text.lower().partition("x")
     try:
         size = int(w), int(h)
     except ValueError:
         size = (0, 0)
     if not sep or min(size) <= 0:
-        raise ConfigError(f"expected WIDTHxHEIGHT with positive integers, got {text!r}", key="--resize")
+        raise ConfigError(f"expected WIDTHxHEIGHT with positive integers, got {text!r}", key=flag)
     problem = image_size_problem(*size)
     if problem:  # refused before anything is allocated
-        raise ConfigError(f"{size[0]}x{size[1]} is {problem}", key="--size")
+        raise ConfigError(f"{size[0]}x{size[1]} is {problem}", key=flag)
     return size
 
 
