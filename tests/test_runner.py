@@ -58,6 +58,15 @@ class FittedSynthesizer(BoringSynthesizer):
         self.mean = state["mean"]
 
 
+class PickySynthesizer(BoringSynthesizer):
+    """Refuses a value its signature allows: only building it finds out."""
+
+    def __init__(self, strength: float = 1.0):
+        super().__init__()
+        if strength <= 0:
+            raise ValueError(f"strength must be positive, got {strength}")
+
+
 def make_registry():
     reg = Registry([], disabled=())
     reg.register("datasets", "boring", RenderableBoring)
@@ -65,6 +74,7 @@ def make_registry():
     reg.register("bev_models", "boring", BoringBEVModel)
     reg.register("synthesizers", "boring", BoringSynthesizer)
     reg.register("synthesizers", "learned", FittedSynthesizer)
+    reg.register("synthesizers", "picky", PickySynthesizer)
     return reg
 
 
@@ -464,6 +474,22 @@ def test_a_file_is_neither_a_run_folder_nor_a_stage_store_and_nothing_is_written
     with pytest.raises(OutputError, match="cannot write"):
         run(recipe_file, out, [f"outputs.stages={a_file / 'stages'}"])
     assert a_file.read_text() == "mine" and not out.exists()
+
+
+def test_an_option_value_a_plugin_refuses_fails_the_run_before_any_stage(recipe_file, tmp_path):
+    out = tmp_path / "out"
+    with pytest.raises(ConfigError) as info:
+        run(recipe_file, out, ["model.options.channels=-2"])
+    assert str(info.value).startswith("model.options: bev_models plugin 'boring' refused its options {'channels': -2}: RuntimeError: ")
+    with pytest.raises(ConfigError) as info:
+        run(recipe_file, out, ["synthesizers.boring={name: picky, options: {strength: -1}}"])
+    assert str(info.value) == ("synthesizers.boring.options: synthesizers plugin 'picky' refused its options {'strength': -1}: "
+                               "ValueError: strength must be positive, got -1")
+    assert not out.exists()
+    # a value the plugin accepts runs as before
+    summary, _ = run(recipe_file, out, ["experiments=[{kind: nvs, synthesizer: boring, fractions: [0.5]}]",
+                                        "synthesizers.boring={name: picky, options: {strength: 2}}"])
+    assert any(s.startswith("transform/boring") for s in summary["ran"])
 
 
 def test_a_refused_only_leaves_no_output_folder(recipe_file, tmp_path):

@@ -169,6 +169,7 @@ def execute(
                 )
             folders[dep] = found
 
+    _check_plugin_options(recipe, todo)
     # Only now: a refused --only must leave no empty output folder behind. The stage store first:
     # a shared one that cannot be written must not leave an empty run folder either.
     _check_writable(stages)
@@ -203,6 +204,32 @@ def execute(
     if not quiet:
         progress._print(f"finished {len(ran)} stage(s), reused {len(reused)}, in {format_seconds(total)}; outputs in {out}")
     return RunSummary(ran=ran, reused=reused, seconds=total)
+
+
+def _check_plugin_options(recipe: Recipe, todo: Sequence[Stage]) -> None:
+    """Build the model and the synthesizers the stages to run will build, once, before any of them.
+
+    The recipe's loader checks option names against a plugin's signature; only the plugin can
+    judge the values (a negative width, an unknown variant). Built here, a refused value fails the
+    run in a second instead of at its first train or fit stage, after minutes of rendering."""
+    kinds = {s.kind for s in todo}
+    refs = []
+    if kinds & {"train", "evaluate"}:
+        refs.append((recipe.model, "model.options", {"grid": recipe.grid}))
+    if kinds & {"fit", "transform"}:
+        names = {s.info.get("synthesizer") for s in todo if s.kind in ("fit", "transform")}
+        refs += [(ref, f"synthesizers.{key}.options", {}) for key, ref in recipe.synthesizers.items() if key in names]
+    import torch
+
+    with torch.random.fork_rng(devices=[]):  # building draws initial weights: leave the stages' streams alone
+        for ref, key, extra in refs:
+            try:
+                ref.create(**extra)
+            except VrkitError:
+                raise
+            except Exception as err:  # noqa: BLE001 - whatever the plugin raised, said in one line
+                raise ConfigError(f"{ref.kind} plugin {ref.name!r} refused its options {ref.options}: "
+                                  f"{type(err).__name__}: {err}", key=key) from err
 
 
 JOBS_ENV = "VRKIT_JOBS"
