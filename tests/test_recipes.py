@@ -340,6 +340,19 @@ def test_errors_name_the_included_file_that_set_the_value(tmp_path):
     assert err.file.endswith("base.yaml") and err.key == "train.max_stepz"
 
 
+def test_errors_name_the_override_that_replaced_a_files_block(tmp_path):
+    write(tmp_path, "base.yaml", BASE.replace("data: {adapter: procedural}", "data: {adapter: procedural, options: {frames_per_scene: 4}}"))
+    child = write(tmp_path, "child.yaml", "include: base.yaml\n")
+    # --set replaced the list the file gave: the value at fault is the override's
+    assert str(error_of(child, ["grid.x=[5, 1]"])) == "--set: grid.x: expected [min, max] with min < max, got [5.0, 1.0]"
+    # --set replaced the whole block: keys the file once set below it are the override's too
+    err = error_of(child, ["data={adapter: recorded, options: {num_framez: 2}}"])
+    assert err.file == "--set" and err.key == "data.options.num_framez"
+    # the file is still named where it set the value
+    err = error_of(write(tmp_path, "bad.yaml", "include: base.yaml\ngrid: {x: [5, 1]}\n"), ["grid.resolution=1"])
+    assert err.file.endswith("bad.yaml") and err.key == "grid.x"
+
+
 def test_invalid_yaml_and_missing_sections(tmp_path):
     err = error_of(write(tmp_path, "bad.yaml", "name: [unclosed\n"))
     assert err.file.endswith("bad.yaml") and "invalid YAML at line" in str(err)

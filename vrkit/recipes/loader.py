@@ -101,7 +101,11 @@ def read_recipe(path: str | Path, overrides: Sequence[str] = ()) -> tuple[dict, 
         if key[0] == "include":
             raise ConfigError("includes are resolved before overrides; edit the file instead", file=OVERRIDE_FILE,
                               key="include")
-        origin[apply_override(data, key, value)] = OVERRIDE_FILE
+        done = apply_override(data, key, value)
+        # The value replaced what the files said below this key: those keys are now the override's.
+        for stale in [p for p in origin if len(p) > len(done) and p[:len(done)] == done]:
+            del origin[stale]
+        origin[done] = OVERRIDE_FILE
     return data, origin
 
 
@@ -240,18 +244,14 @@ def parse_override(text: str) -> tuple[tuple, Any]:
         raise ConfigError(f"expected KEY=VALUE, got {text!r}", file=OVERRIDE_FILE, key=text)
     key, value_text = text.split("=", 1)
     key = key.strip()
-    path: list[str | int] = []
-    for segment in key.split("."):
-        m = _SEGMENT.match(segment)
-        if not m:
-            raise ConfigError(
-                f"malformed key {key!r}; expected names separated by dots with optional [index], "
-                "e.g. train.lr or experiments[2].fractions",
-                file=OVERRIDE_FILE,
-                key=key or None,
-            )
-        path.append(m.group(1))
-        path.extend(int(i) for i in _INDEX.findall(m.group(2)))
+    path = key_path(key)
+    if path is None:
+        raise ConfigError(
+            f"malformed key {key!r}; expected names separated by dots with optional [index], "
+            "e.g. train.lr or experiments[2].fractions",
+            file=OVERRIDE_FILE,
+            key=key or None,
+        )
     try:
         value = load_yaml(value_text) if value_text.strip() else None
     except DuplicateKeyError as err:
@@ -259,7 +259,19 @@ def parse_override(text: str) -> tuple[tuple, Any]:
     except yaml.YAMLError as err:
         problem = getattr(err, "problem", None) or "not valid YAML"
         raise ConfigError(f"cannot parse the value {value_text!r}: {problem}", file=OVERRIDE_FILE, key=key) from err
-    return tuple(path), value
+    return path, value
+
+
+def key_path(key: str) -> tuple | None:
+    """``"experiments[2].fractions"`` -> ``("experiments", 2, "fractions")``; None if malformed."""
+    path: list[str | int] = []
+    for segment in key.split("."):
+        m = _SEGMENT.match(segment)
+        if not m:
+            return None
+        path.append(m.group(1))
+        path.extend(int(i) for i in _INDEX.findall(m.group(2)))
+    return tuple(path)
 
 
 def apply_override(data: dict, path: tuple, value: Any) -> tuple:
@@ -320,7 +332,9 @@ def _wrap(err: VrkitError, ctx: Context, path: tuple) -> ConfigError:
         sub = err.key or ""
         if sub and not sub.startswith(key):
             sub = f"{key}.{sub}" if not sub.startswith("[") else key + sub
-        return ConfigError(err.message, file=ctx.file_of(path), key=sub or key)
+        # The file that set the key at fault, which may not be the one that set its block.
+        where = (key_path(sub) if sub else None) or path
+        return ConfigError(err.message, file=ctx.file_of(where), key=sub or key)
     return ConfigError(str(err), file=ctx.file_of(path), key=key)
 
 
