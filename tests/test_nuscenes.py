@@ -296,6 +296,17 @@ def test_unknown_camera_channel(exported):
         NuScenesAdapter(exported, version=V, cameras="LIDAR_TOP")
 
 
+def test_a_missing_root_or_version_folder_names_the_option(copy, tmp_path):
+    with pytest.raises(ConfigError) as info:
+        NuScenesAdapter(tmp_path / "nowhere", version=V)
+    assert info.value.key == "root" and str(info.value) == f"root: nuScenes data root not found: {tmp_path / 'nowhere'}"
+    with pytest.raises(ConfigError) as info:
+        NuScenesAdapter(copy)  # the default version, v1.0-mini, is not the one exported
+    assert info.value.key == "version"
+    assert str(info.value) == (f"version: {copy} has no version folder 'v1.0-mini' (the folder of the JSON tables); "
+                               f"version folders there: {V}")
+
+
 def test_missing_and_malformed_tables(copy):
     (copy / V / "instance.json").unlink()
     with pytest.raises(DataError, match=r"instance\.json: table missing"):

@@ -492,6 +492,22 @@ def test_an_option_value_a_plugin_refuses_fails_the_run_before_any_stage(recipe_
     assert any(s.startswith("transform/boring") for s in summary["ran"])
 
 
+def test_a_data_set_that_cannot_be_opened_fails_the_run_before_anything_is_written(recipe_file, tmp_path):
+    class Unreadable(RenderableBoring):
+        def __init__(self, num_frames: int = 6):
+            raise FileNotFoundError(2, "No such file or directory", "/data/tables.json")
+
+    reg = make_registry()
+    reg.register("datasets", "unreadable", Unreadable)
+    recipe = load_recipe(recipe_file, ["data.adapter=unreadable"], registry=reg)
+    out = tmp_path / "out"
+    with pytest.raises(ConfigError) as info:
+        execute(build_plan(recipe), recipe, out, quiet=True)
+    assert str(info.value) == ("data.options: datasets plugin 'unreadable' refused its options {'num_frames': 6}: "
+                               "FileNotFoundError: [Errno 2] No such file or directory: '/data/tables.json'")
+    assert not out.exists()
+
+
 def test_a_refused_only_leaves_no_output_folder(recipe_file, tmp_path):
     recipe, plan = load(recipe_file)
     out = tmp_path / "never"

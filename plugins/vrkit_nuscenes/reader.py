@@ -234,8 +234,12 @@ class NuScenesAdapter(DatasetAdapter):
             raise ConfigError("expected the path of a nuScenes-format data set (the folder holding the version folder)", key="root")
         self.root = Path(root).expanduser()
         if not self.root.is_dir():
-            raise DataError(f"nuScenes data root not found: {self.root}")
+            raise ConfigError(f"nuScenes data root not found: {self.root}", key="root")
         self.version = str(version)
+        if not (self.root / self.version).is_dir():
+            found = sorted(p.name for p in self.root.iterdir() if p.is_dir() and (p / "scene.json").is_file())
+            raise ConfigError(f"{self.root} has no version folder {self.version!r} (the folder of the JSON tables); "
+                              f"version folders there: {', '.join(found) if found else '(none)'}", key="version")
         self.cameras = (cameras,) if isinstance(cameras, str) else tuple(str(c) for c in cameras)
         if not self.cameras or len(set(self.cameras)) != len(self.cameras):
             raise ConfigError(f"expected one or more distinct camera channels, got {list(self.cameras)}", key="cameras")

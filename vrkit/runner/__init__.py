@@ -169,7 +169,8 @@ def execute(
                 )
             folders[dep] = found
 
-    _check_plugin_options(recipe, todo)
+    adapters: dict[str, Any] = {}  # one instance of each data set for the whole run
+    _check_plugins(recipe, todo, adapters)
     # Only now: a refused --only must leave no empty output folder behind. The stage store first:
     # a shared one that cannot be written must not leave an empty run folder either.
     _check_writable(stages)
@@ -178,7 +179,6 @@ def execute(
     if reused and not quiet:
         progress._print(f"{len(reused)} of {len(plan)} stages already done in {stages}; {len(todo)} to run")
     ran: list[str] = []
-    adapters: dict[str, Any] = {}  # one instance of each data set for the whole run
     t0 = time.perf_counter()
     _render_ahead(recipe, todo, adapters, progress, jobs)
     for stage in todo:
@@ -206,13 +206,23 @@ def execute(
     return RunSummary(ran=ran, reused=reused, seconds=total)
 
 
-def _check_plugin_options(recipe: Recipe, todo: Sequence[Stage]) -> None:
-    """Build the model and the synthesizers the stages to run will build, once, before any of them.
+def _check_plugins(recipe: Recipe, todo: Sequence[Stage], adapters: dict[str, Any]) -> None:
+    """Build the data adapters, the model and the synthesizers the stages to run will use, before any of them.
 
     The recipe's loader checks option names against a plugin's signature; only the plugin can
-    judge the values (a negative width, an unknown variant). Built here, a refused value fails the
-    run in a second instead of at its first train or fit stage, after minutes of rendering."""
+    judge the values (a negative width, an unknown variant, a data root without its tables).
+    Built here, a refused value fails the run in one line before anything is written, instead of
+    at its first prepare, train or fit stage. The adapters go into ``adapters``, which the run's
+    stages share, so none is built twice."""
+    from vrkit.runner.stages import build_adapter
+
     kinds = {s.kind for s in todo}
+    domains = {s.info.get("domain", "train") for s in todo if s.kind == "prepare"} | ({"train"} if "fit" in kinds else set())
+    for domain in sorted(domains, reverse=True):  # "train" first: its errors are the likelier ones
+        key = domain if recipe.data.cross_domain else "train"
+        if key not in adapters:
+            where = "data.test.options" if key == "eval" else "data.options"
+            adapters[key] = _refusal_in_one_line(recipe.data.adapter_for(key), where, lambda: build_adapter(recipe, key))
     refs = []
     if kinds & {"train", "evaluate"}:
         refs.append((recipe.model, "model.options", {"grid": recipe.grid}))
@@ -222,14 +232,19 @@ def _check_plugin_options(recipe: Recipe, todo: Sequence[Stage]) -> None:
     import torch
 
     with torch.random.fork_rng(devices=[]):  # building draws initial weights: leave the stages' streams alone
-        for ref, key, extra in refs:
-            try:
-                ref.create(**extra)
-            except VrkitError:
-                raise
-            except Exception as err:  # noqa: BLE001 - whatever the plugin raised, said in one line
-                raise ConfigError(f"{ref.kind} plugin {ref.name!r} refused its options {ref.options}: "
-                                  f"{type(err).__name__}: {err}", key=key) from err
+        for ref, where, extra in refs:
+            _refusal_in_one_line(ref, where, functools.partial(ref.create, **extra))
+
+
+def _refusal_in_one_line(ref: Any, where: str, build: Callable[[], Any]) -> Any:
+    """``build()``; whatever a plugin raises that is not a vrkit error becomes one line naming ``where``."""
+    try:
+        return build()
+    except VrkitError:
+        raise
+    except Exception as err:  # noqa: BLE001 - whatever the plugin raised, said in one line
+        raise ConfigError(f"{ref.kind} plugin {ref.name!r} refused its options {ref.options}: "
+                          f"{type(err).__name__}: {err}", key=where) from err
 
 
 JOBS_ENV = "VRKIT_JOBS"

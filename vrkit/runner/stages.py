@@ -79,7 +79,7 @@ class StageContext:
         """The data adapter of ``domain`` (``"train"`` or ``"eval"``), built once per run."""
         key = domain if self.recipe.data.cross_domain else "train"
         if key not in self.adapters:
-            self.adapters[key] = _adapter(self.recipe, key)
+            self.adapters[key] = build_adapter(self.recipe, key)
         return self.adapters[key]
 
     def prepared(self, folder: Path) -> dict[str, Any]:
@@ -89,7 +89,8 @@ class StageContext:
         return self.cache[key]
 
 
-def _adapter(recipe: Recipe, domain: str = "train"):
+def build_adapter(recipe: Recipe, domain: str = "train"):
+    """The data adapter of ``domain``, built from the recipe; a ConfigError names the recipe key."""
     try:
         return recipe.data.adapter_for(domain).create()
     except ConfigError as err:  # name the recipe key, not just the constructor argument
