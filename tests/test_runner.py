@@ -506,6 +506,11 @@ def test_a_data_set_that_cannot_be_opened_fails_the_run_before_anything_is_writt
     assert str(info.value) == ("data.options: datasets plugin 'unreadable' refused its options {'num_frames': 6}: "
                                "FileNotFoundError: [Errno 2] No such file or directory: '/data/tables.json'")
     assert not out.exists()
+    # a split the data set lacks is found before any stage too
+    with pytest.raises(DataError) as info:
+        run(recipe_file, out, ["data.test_split=tset"])
+    assert str(info.value).startswith("data.adapter 'boring' has no split 'tset'; it offers [")
+    assert not out.exists()
 
 
 def test_a_refused_only_leaves_no_output_folder(recipe_file, tmp_path):

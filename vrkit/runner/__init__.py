@@ -210,11 +210,12 @@ def _check_plugins(recipe: Recipe, todo: Sequence[Stage], adapters: dict[str, An
     """Build the data adapters, the model and the synthesizers the stages to run will use, before any of them.
 
     The recipe's loader checks option names against a plugin's signature; only the plugin can
-    judge the values (a negative width, an unknown variant, a data root without its tables).
+    judge the values (a negative width, an unknown variant, a data root without its tables), and
+    only a built data set knows its splits.
     Built here, a refused value fails the run in one line before anything is written, instead of
     at its first prepare, train or fit stage. The adapters go into ``adapters``, which the run's
     stages share, so none is built twice."""
-    from vrkit.runner.stages import build_adapter
+    from vrkit.runner.stages import build_adapter, check_prepare_split
 
     kinds = {s.kind for s in todo}
     domains = {s.info.get("domain", "train") for s in todo if s.kind == "prepare"} | ({"train"} if "fit" in kinds else set())
@@ -223,6 +224,10 @@ def _check_plugins(recipe: Recipe, todo: Sequence[Stage], adapters: dict[str, An
         if key not in adapters:
             where = "data.test.options" if key == "eval" else "data.options"
             adapters[key] = _refusal_in_one_line(recipe.data.adapter_for(key), where, lambda: build_adapter(recipe, key))
+    for stage in todo:  # a split the data set lacks, found now rather than at its stage
+        if stage.kind == "prepare":
+            domain = stage.info.get("domain", "train")
+            check_prepare_split(recipe, stage, adapters[domain if recipe.data.cross_domain else "train"])
     refs = []
     if kinds & {"train", "evaluate"}:
         refs.append((recipe.model, "model.options", {"grid": recipe.grid}))

@@ -137,13 +137,19 @@ def prepare_frames(ctx: StageContext):
     domain = info.get("domain", "train")
     adapter = ctx.adapter(domain)
     split, label = info["split"], info["rig"]
-    if split not in adapter.splits():
-        raise DataError(f"{_data_key(r, domain)} {r.data.adapter_for(domain).name!r} has no split {split!r}; "
-                        f"it offers {list(adapter.splits())}")
+    check_prepare_split(r, ctx.stage, adapter)
     try:
         return adapter.frames(split, served_rig(adapter, r, label))
     except UnsupportedRigError as err:
         raise UnsupportedRigError(f"cannot prepare rig {label!r} ({ctx.stage.id}): {err}") from None
+
+
+def check_prepare_split(recipe: Recipe, stage: Stage, adapter: Any) -> None:
+    """Refuse a prepare stage whose split its domain's data set does not have."""
+    domain, split = stage.info.get("domain", "train"), stage.info["split"]
+    if split not in adapter.splits():
+        raise DataError(f"{_data_key(recipe, domain)} {recipe.data.adapter_for(domain).name!r} has no split {split!r}; "
+                        f"it offers {list(adapter.splits())}")
 
 
 def run_prepare(ctx: StageContext) -> dict[str, Any]:
