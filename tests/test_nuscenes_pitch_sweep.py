@@ -46,7 +46,7 @@ def test_the_root_is_required_with_one_clear_line():
     from vrkit.runner import stages
 
     with pytest.raises(ConfigError, match=r"nuscenes_pitch_sweep.yaml: data\.options\.root: expected the path"):
-        stages._adapter(recipe, "train")
+        stages.build_adapter(recipe, "train")
 
 
 def test_trains_on_nuscenes_format_and_evaluates_in_the_built_in_world(nuscenes_root, tmp_path, one_torch_thread):
