@@ -6,7 +6,7 @@ import math
 import pytest
 
 import vrkit.cli.main as cli
-from vrkit.rig import preset
+from vrkit.rig import load_rig, preset
 
 
 @pytest.fixture
@@ -48,6 +48,28 @@ def test_ftheta_intrinsics_and_file_input(main, capsys, tmp_path):
     assert cam["model"] == "ftheta"
     assert set(cam["intrinsics"]) == {"cx", "cy", "bw_poly", "max_fov_deg"}
     assert cam["intrinsics"]["max_fov_deg"] == pytest.approx(120.0)
+
+
+@pytest.mark.parametrize("name", ["nuscenes_6cam", "drivesim_ftheta_front"])
+def test_what_json_prints_is_a_rig_file(main, capsys, tmp_path, name):
+    # The 3x3 K and 4x4 pose of a pinhole, an f-theta polynomial whose small coefficients JSON
+    # writes as 1e-08 (a string to YAML 1.1): saved as printed, the file is the same rig.
+    path = tmp_path / f"{name}.json"
+    path.write_text(json.dumps(run_json(main, capsys, name)))
+    assert run_json(main, capsys, str(path)) == run_json(main, capsys, name)
+    back, rig = load_rig(str(path)), preset(name)
+    for a, b in zip(back.cameras, rig.cameras):
+        assert a.model == b.model and a.sensor_to_ego == pytest.approx(b.sensor_to_ego, abs=1e-12)
+
+
+def test_a_skewed_intrinsic_matrix_is_refused(main, capsys, tmp_path):
+    data = run_json(main, capsys, "nuscenes_front")
+    data["cameras"][0]["intrinsics"][0][1] = 0.5
+    path = tmp_path / "skewed.json"
+    path.write_text(json.dumps(data))
+    assert main(["rig", "show", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"vrkit: error: {path}: cameras[0].intrinsics: expected a pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
 
 
 def test_table(main, capsys):

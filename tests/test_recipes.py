@@ -364,6 +364,14 @@ def test_invalid_yaml_and_missing_sections(tmp_path):
     assert err.file.endswith("absent.yaml") and "cannot read" in str(err)
 
 
+def test_floats_with_an_exponent_and_no_dot_are_numbers_as_in_json():
+    from vrkit._yaml import load_yaml
+
+    # PyYAML alone (YAML 1.1) reads 1e-3 as the string '1e-3'
+    assert load_yaml("[1e-08, 3E5, -2.5e+3, 1.0e-3, 1, 1_000, 1e, e5, '1e3', 0x1F]") == [
+        1e-08, 3e5, -2500.0, 1e-3, 1, 1000, "1e", "e5", "1e3", 31]
+
+
 def test_a_key_given_twice_is_refused_not_silently_overwritten(tmp_path):
     # PyYAML would keep the second lr; the user meant one of them.
     err = error_of(write(tmp_path, "twice.yaml", BASE + "train:\n  lr: 1.0e-3\n  batch_size: 4\n  lr: 3.0e-3\n"))

@@ -10,11 +10,26 @@ path (and, for YAML, both lines).
 from __future__ import annotations
 
 import json
+import re
 from typing import Any
 
 import yaml
 
 _MERGE = "tag:yaml.org,2002:merge"
+
+
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that also reads ``1e-08`` and ``3E5`` as floats, as YAML 1.2 and JSON do.
+
+    PyYAML follows YAML 1.1, whose floats need a dot: ``1e-08`` (what ``json.dumps`` writes for a
+    small polynomial coefficient) would load as the string ``'1e-08'``."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"),
+)
 
 
 class DuplicateKeyError(ValueError):
@@ -33,12 +48,13 @@ class DuplicateKeyError(ValueError):
 
 
 def load_yaml(text: str) -> Any:
-    """``yaml.safe_load(text)``; a key repeated within one mapping raises :class:`DuplicateKeyError`.
+    """``yaml.safe_load(text)`` (floats as YAML 1.2 writes them too, see :class:`_Loader`); a key
+    repeated within one mapping raises :class:`DuplicateKeyError`.
 
     Syntax errors are ``yaml.YAMLError`` as before. YAML's merge key (``<<: *defaults``) may still
     be overridden by the mapping's own keys: that is what it is for.
     """
-    loader = yaml.SafeLoader(text)
+    loader = _Loader(text)
     try:  # one parse: the node tree is checked, then built (what yaml.safe_load does in one step)
         node = loader.get_single_node()
         if node is None:

@@ -311,6 +311,8 @@ class CameraSpec:
 
 
 def _pose_from_dict(d: Any, *, file: str | None, key: str) -> np.ndarray:
+    if isinstance(d, (list, tuple)):  # the bare 4x4 rows ``vrkit rig show --json`` prints
+        d = {"matrix": d}
     d = _parse.mapping(d, file=file, key=key, what="a mapping with translation and rotation, or matrix")
     if "matrix" in d:
         _parse.check_keys(d, allowed=("matrix",), file=file, key=key)

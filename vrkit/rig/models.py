@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Mapping
+from typing import Any, ClassVar, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -131,13 +131,27 @@ class PinholeModel:
 
     @classmethod
     def from_dict(cls, d: Mapping, *, file: str | None = None, key: str | None = None) -> "PinholeModel":
-        d = _parse.mapping(d, file=file, key=key)
+        """From ``{fx, fy, cx, cy}``, or the 3x3 matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``
+        (what ``vrkit rig show --json`` prints)."""
+        if isinstance(d, (list, tuple)):
+            d = _from_matrix(d, file=file, key=key)
+        d = _parse.mapping(d, file=file, key=key, what="a mapping {fx, fy, cx, cy} or a 3x3 matrix")
         _parse.check_keys(d, allowed=("fx", "fy", "cx", "cy"), required=("fx", "fy", "cx", "cy"), file=file, key=key)
         values = {k: _parse.number(d[k], file=file, key=_parse.join(key, k)) for k in ("fx", "fy", "cx", "cy")}
         for k in ("fx", "fy"):
             if values[k] <= 0:
                 raise RigError(f"focal length must be positive, got {values[k]}", file=file, key=_parse.join(key, k))
         return cls(**values)
+
+
+def _from_matrix(rows: Sequence, *, file: str | None, key: str | None) -> dict[str, float]:
+    """``{fx, fy, cx, cy}`` of a 3x3 pinhole matrix; a skewed or projective one is refused."""
+    if len(rows) != 3:
+        raise RigError(f"expected a 3x3 matrix (3 rows of 3 numbers), got {len(rows)} rows", file=file, key=key)
+    k = [_parse.numbers(r, length=3, file=file, key=_parse.join(key, i)) for i, r in enumerate(rows)]
+    if k[0][1] != 0 or k[1][0] != 0 or k[2] != [0.0, 0.0, 1.0]:
+        raise RigError(f"expected a pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got {k}", file=file, key=key)
+    return {"fx": k[0][0], "fy": k[1][1], "cx": k[0][2], "cy": k[1][2]}
 
 
 @dataclass(frozen=True)
