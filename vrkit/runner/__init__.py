@@ -211,10 +211,9 @@ def _check_plugins(recipe: Recipe, todo: Sequence[Stage], adapters: dict[str, An
 
     The recipe's loader checks option names against a plugin's signature; only the plugin can
     judge the values (a negative width, an unknown variant, a data root without its tables), and
-    only a built data set knows its splits.
-    Built here, a refused value fails the run in one line before anything is written, instead of
-    at its first prepare, train or fit stage. The adapters go into ``adapters``, which the run's
-    stages share, so none is built twice."""
+    only a built data set knows its splits. Built here, a refused value or a missing split fails
+    the run in one line before anything is written, instead of at its first prepare, train or fit
+    stage. The adapters go into ``adapters``, which the run's stages share, so none is built twice."""
     from vrkit.runner.stages import build_adapter, check_prepare_split
 
     kinds = {s.kind for s in todo}
