@@ -171,6 +171,18 @@ def test_explicit_target_rig_from_a_relative_file(tmp_path):
     assert err.key == "experiments[0].targets" and "needs target rigs with the source's cameras" in str(err)
 
 
+def test_a_json_rig_beside_the_recipe_is_a_rig_file(tmp_path):
+    import json
+
+    from vrkit.cli.rig import rig_summary
+    from vrkit.rig import preset
+
+    # what `vrkit rig show --json` prints, saved next to the recipe and named without a folder
+    (tmp_path / "other.json").write_text(json.dumps(rig_summary(preset("nuscenes_front").resized(176, 96).renamed("other"))))
+    r = load(write(tmp_path, "r.yaml", BASE.replace("targets: [{perturb: {pitch: -5}}]", "targets: [{rig: other.json}]")))
+    assert r.target_names[0] == "other" and r.to_dict()["rigs"]["targets"][0]["rig"] == str(tmp_path / "other.json")
+
+
 def test_yaml_1_1_exponent_strings_are_numbers(tmp_path):
     r = load(write(tmp_path, "r.yaml", BASE + "train: {lr: 1e-3, weight_decay: 1e-7}\n"))
     assert r.train.lr == 1e-3 and r.train.weight_decay == 1e-7

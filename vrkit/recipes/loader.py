@@ -166,7 +166,7 @@ def _read_tree(path: Path, stack: tuple[Path, ...]) -> tuple[dict, dict[tuple, s
 
 
 def _looks_like_path(value: Any) -> bool:
-    return isinstance(value, str) and (value.endswith((".yaml", ".yml")) or "/" in value or "\\" in value)
+    return isinstance(value, str) and (value.endswith((".yaml", ".yml", ".json")) or "/" in value or "\\" in value)
 
 
 def _absolute_paths(data: dict, base: Path) -> None:

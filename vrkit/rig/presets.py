@@ -164,7 +164,7 @@ def _named_or_file(spec: str | os.PathLike, *, file: str | None, key: str | None
     path = _resolve(text, file)
     if path.is_file():
         return RigSpec.load(path)
-    looks_like_path = os.sep in text or text.endswith((".yaml", ".yml"))
+    looks_like_path = os.sep in text or text.endswith((".yaml", ".yml", ".json"))
     if looks_like_path:
         raise ConfigError(f"rig file not found: {path}", file=file, key=key)
     raise ConfigError(
