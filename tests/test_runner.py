@@ -170,8 +170,11 @@ def test_two_recipes_share_one_stage_store_and_keep_their_reports_apart(recipe_f
     common = {s.id for s in other_plan if s.kind != "report" and plan[s.id].key == s.key}
     assert common and {s.split("/")[0] for s in common} >= {"prepare", "fit", "transform"}
     assert set(second["reused"]) == common and not any(s.startswith(("prepare/", "fit/", "transform/")) for s in second["ran"])
-    assert json.loads((tmp_path / "a" / "results.json").read_text())["recipe"] == "r"
-    assert json.loads((tmp_path / "b" / "results.json").read_text())["recipe"] == "other"
+    for folder, name, its_plan in ((tmp_path / "a", "r", plan), (tmp_path / "b", "other", other_plan)):
+        results = json.loads((folder / "results.json").read_text())
+        # each report reads its evaluations from the shared store, not from <run folder>/stages
+        assert results["recipe"] == name and not results["missing"]
+        assert len(results["results"]) == len(its_plan.of_kind("evaluate"))
     # a stages folder that holds someone's files is refused, as a run folder is, before anything is written
     (tmp_path / "notes").mkdir()
     (tmp_path / "notes" / "todo.txt").write_text("mine")

@@ -46,15 +46,14 @@ from vrkit.report.tables import (
 
 __all__ = ["write_report", "collect", "plot_series"]
 
-_STAGES = "stages"
-
-
 def collect(recipe: Recipe, out: Path) -> dict[str, Any]:
-    """Finished evaluate, train and transform stages of ``recipe``'s full plan in ``out``."""
+    """Finished evaluate, train and transform stages of ``recipe``'s full plan, in the stage store
+    of the run folder ``out`` (``outputs.stages`` when the recipe names a shared one)."""
+    from vrkit.runner import stages_dir
     from vrkit.runner.store import StageStore
 
     plan = build_plan(recipe)
-    store = StageStore(out / _STAGES)
+    store = StageStore(stages_dir(recipe, out))
     found: dict[str, Any] = {"evaluate": [], "missing": [], "train": {}, "transform": [], "prepare": {}}
     for stage in plan:
         folder = store.find(stage.key, stage.kind)
