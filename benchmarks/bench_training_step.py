@@ -43,7 +43,7 @@ def prepared_setup(recipe_path: str, out: Path, scenes: int, experiment: str = "
     plan = build_plan(recipe)
     train = plan.of_kind("train")[0]
     execute(plan.select(list(train.deps)), recipe, out, quiet=True)
-    folders = stage_folders(plan, out)
+    folders = stage_folders(plan, out, recipe)
     work = Path(tempfile.mkdtemp(prefix="vrkit-bench-train-"))  # not in the run folder, which holds vrkit's files only
     ctx = StageContext(recipe=recipe, stage=train, deps={d: folders[d] for d in train.deps}, out=work)
     return recipe, ctx

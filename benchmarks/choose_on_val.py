@@ -38,7 +38,7 @@ def validation_iou(recipe_path: str, lr: float, steps: int, seeds: list[int], ou
     recipe = load_recipe(recipe_path, [*overrides, f"data.test_split={recipe.data.val_split}"])
     plan = build_plan(recipe)
     execute(plan, recipe, out, quiet=True)
-    folders = stage_folders(plan, out)
+    folders = stage_folders(plan, out, recipe)
     ious = []
     for stage in plan.of_kind("evaluate"):
         metrics = json.loads((folders[stage.id] / "metrics.json").read_text())
