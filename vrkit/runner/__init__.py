@@ -214,19 +214,17 @@ def _check_plugins(recipe: Recipe, todo: Sequence[Stage], adapters: dict[str, An
     only a built data set knows its splits. Built here, a refused value or a missing split fails
     the run in one line before anything is written, instead of at its first prepare, train or fit
     stage. The adapters go into ``adapters``, which the run's stages share, so none is built twice."""
-    from vrkit.runner.stages import build_adapter, check_prepare_split
+    from vrkit.runner.stages import adapter_options_key, check_prepare_split
 
-    kinds = {s.kind for s in todo}
-    domains = {s.info.get("domain", "train") for s in todo if s.kind == "prepare"} | ({"train"} if "fit" in kinds else set())
-    for domain in sorted(domains, reverse=True):  # "train" first: its errors are the likelier ones
-        key = domain if recipe.data.cross_domain else "train"
-        if key not in adapters:
-            where = "data.test.options" if key == "eval" else "data.options"
-            adapters[key] = _refusal_in_one_line(recipe.data.adapter_for(key), where, lambda: build_adapter(recipe, key))
-    for stage in todo:  # a split the data set lacks, found now rather than at its stage
-        if stage.kind == "prepare":
+    for stage in todo:  # prepare and fit stages read a data set; a prepare stage's split must exist
+        if stage.kind in ("prepare", "fit"):
             domain = stage.info.get("domain", "train")
-            check_prepare_split(recipe, stage, adapters[domain if recipe.data.cross_domain else "train"])
+            ctx = StageContext(recipe, stage, {}, Path(), adapters=adapters)  # builds each adapter once, into adapters
+            adapter = _refusal_in_one_line(recipe.data.adapter_for(domain), adapter_options_key(recipe, domain),
+                                           lambda: ctx.adapter(domain))
+            if stage.kind == "prepare":
+                check_prepare_split(recipe, stage, adapter)
+    kinds = {s.kind for s in todo}
     refs = []
     if kinds & {"train", "evaluate"}:
         refs.append((recipe.model, "model.options", {"grid": recipe.grid}))

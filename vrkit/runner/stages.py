@@ -89,14 +89,19 @@ class StageContext:
         return self.cache[key]
 
 
+def adapter_options_key(recipe: Recipe, domain: str = "train") -> str:
+    """The recipe key of the options the adapter of ``domain`` is built with."""
+    return "data.test.options" if domain == "eval" and recipe.data.cross_domain else "data.options"
+
+
 def build_adapter(recipe: Recipe, domain: str = "train"):
     """The data adapter of ``domain``, built from the recipe; a ConfigError names the recipe key."""
     try:
         return recipe.data.adapter_for(domain).create()
     except ConfigError as err:  # name the recipe key, not just the constructor argument
         if err.key and not err.file:
-            where = "data.test.options" if domain == "eval" and recipe.data.cross_domain else "data.options"
-            raise ConfigError(err.message, file=str(recipe.path) if recipe.path else None, key=f"{where}.{err.key}") from None
+            raise ConfigError(err.message, file=str(recipe.path) if recipe.path else None,
+                              key=f"{adapter_options_key(recipe, domain)}.{err.key}") from None
         raise
 
 
