@@ -10,7 +10,8 @@ from typing import Sequence
 from vrkit.errors import VrkitError
 
 # Sub-command -> its module in vrkit.cli; each defines add_parser(subparsers) and run(args) -> int.
-COMMANDS = {"rig": "rig", "plugins": "plugins", "run": "run", "render": "render", "export": "export", "nvs-eval": "nvs_eval"}
+COMMANDS = {"rig": "rig", "plugins": "plugins", "run": "run", "report": "report", "render": "render", "export": "export",
+            "nvs-eval": "nvs_eval"}
 
 
 def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:

@@ -17,8 +17,9 @@ import base64
 import datetime as _dt
 import html
 import json
+import sys
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -28,6 +29,7 @@ from vrkit.recipes import SOURCE, Recipe, build_plan
 from vrkit.recipes.plan import TRAIN_DATA
 from vrkit.recipes.schema import DELTA_NAMES
 from vrkit.report.figures import bev_picture, camera_picture, delta_plot, example_row, png
+from vrkit.report.imported import agrees, read_results
 from vrkit.report.stats import INTERVAL_METHOD, TEST_METHOD, paired_test
 from vrkit.report.tables import (
     VAL_BEST,
@@ -46,22 +48,37 @@ from vrkit.report.tables import (
 
 __all__ = ["write_report", "collect", "plot_series"]
 
-def collect(recipe: Recipe, out: Path) -> dict[str, Any]:
+def collect(recipe: Recipe, out: Path, results: Sequence[str | Path] = (), warn=None) -> dict[str, Any]:
     """Finished evaluate, train and transform stages of ``recipe``'s full plan, in the stage store
-    of the run folder ``out`` (``outputs.stages`` when the recipe names a shared one)."""
+    of the run folder ``out`` (``outputs.stages`` when the recipe names a shared one).
+
+    ``results``: ``results.json`` files of other runs (:mod:`vrkit.report.imported`); an
+    evaluation the store lacks is taken from them (folder and prepared data None), and
+    ``found["imported"]`` counts them per file."""
     from vrkit.runner import stages_dir
     from vrkit.runner.store import StageStore
 
+    warn = warn or (lambda line: print(line, file=sys.stderr))
     plan = build_plan(recipe)
     store = StageStore(stages_dir(recipe, out))
-    found: dict[str, Any] = {"evaluate": [], "missing": [], "train": {}, "transform": [], "prepare": {}}
+    imported = read_results(results, {s.key: s.info for s in plan if s.kind == "evaluate"}, warn)
+    found: dict[str, Any] = {"evaluate": [], "missing": [], "train": {}, "transform": [], "prepare": {},
+                             "imported": {str(p): 0 for p in results}}
     for stage in plan:
         folder = store.find(stage.key, stage.kind)
         if stage.kind == "evaluate":
+            other = imported.get(stage.key)
             if folder is None:
-                found["missing"].append(stage.id)
+                if other is None:
+                    found["missing"].append(stage.id)
+                else:
+                    found["evaluate"].append((stage, None, other.metrics, None))
+                    found["imported"][other.source] += 1
                 continue
             metrics = json.loads((folder / "metrics.json").read_text())
+            if other is not None and not agrees(other, metrics):
+                warn(f"vrkit: warning: {other.source}: {stage.id} has IoU {other.metrics['iou']:.6f} there and "
+                     f"{float(metrics['iou']):.6f} in {store.root}; the report uses the stage store's")
             prep = store.find(stage.dep_keys[1], "prepare")
             found["evaluate"].append((stage, folder, metrics, prep))
         elif stage.kind == "train" and folder is not None:
@@ -123,7 +140,8 @@ def _bev_examples(recipe: Recipe, found: dict[str, Any], limit: int) -> dict[str
     first_seed = recipe.seeds[0]
     for stage, folder, metrics, prep in found["evaluate"]:
         # one picture per method: the first seed's model on the test frames
-        if stage.info.get("split", "test") == "test" and stage.info.get("seed", first_seed) == first_seed:
+        # (imported results have no folder, so no pictures)
+        if folder is not None and stage.info.get("split", "test") == "test" and stage.info.get("seed", first_seed) == first_seed:
             by_rig.setdefault(stage.info["rig"], []).append((stage, folder, prep))
     pictures: dict[str, bytes] = {}
     for rig, evals in by_rig.items():
@@ -179,16 +197,18 @@ def _nvs_examples(found: dict[str, Any]) -> dict[str, bytes]:
 
 
 def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mapping[str, Path] | None = None,
-                 extra: Mapping[str, Path] | None = None) -> str:
+                 extra: Mapping[str, Path] | None = None, results: Sequence[str | Path] = ()) -> str:
     """Write every report file into ``out``; return a one-line summary.
 
     ``plan``, ``eval_folders`` and ``extra`` are accepted for the runner's convenience; the
     report always reads the recipe's full plan so that ``--only`` runs report everything done.
+    ``results``: ``results.json`` files of other runs whose evaluations of this plan count too
+    (:func:`collect`).
     """
     out = Path(out)
-    found = collect(recipe, out)
+    found = collect(recipe, out, results)
     rig_order = [TRAIN_DATA, SOURCE, *recipe.target_names] if recipe.data.cross_domain else [SOURCE, *recipe.target_names]
-    rows = make_rows([(s.info, m) for s, _, m, _ in found["evaluate"]], rig_order)
+    rows = make_rows([({**s.info, "key": s.key}, m) for s, _, m, _ in found["evaluate"]], rig_order)
     study = summarize_study(recipe, rows)
     summary = study["summary"]
     trains = {k: {"seconds": v.get("seconds"), **(v.get("summary") or {})} for k, v in found["train"].items()}
@@ -202,6 +222,7 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
         "written": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "classes": list(recipe.grid.class_names),
         "missing": found["missing"],
+        "imported": found["imported"],
         "train": trains,
         "units": {"yaw": "deg", "pitch": "deg", "roll": "deg", "height": "m", "depth": "m", "lateral": "m"},
         "domain": domain_gap(recipe, summary),
@@ -240,6 +261,8 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
     if recipe.outputs.html:
         _write(out / "report.html", _html(recipe, tables, rows, meta, plots, examples, nvs))
     missing = f", {len(found['missing'])} evaluations not run yet" if found["missing"] else ""
+    if found["imported"]:
+        missing += f", {sum(found['imported'].values())} of them from {len(found['imported'])} results file(s)"
     seeds = f" over {len(recipe.seeds)} seeds" if len(recipe.seeds) > 1 else ""
     return f"{len(rows)} results{seeds}{missing}; report in {out / 'report.md'}"
 
@@ -429,6 +452,7 @@ def _markdown(recipe, rows, tables, meta, plots, examples, nvs) -> str:
     lines += _statistics_lines(recipe, tables)
     if meta["missing"]:
         lines += [f"Not run yet: {', '.join(meta['missing'])}", ""]
+    lines += _imported_lines(meta)
     lines += _domain_lines(meta)
     lines += ["## Training", "", *_train_lines(meta), ""]
     if plots:
@@ -441,6 +465,13 @@ def _markdown(recipe, rows, tables, meta, plots, examples, nvs) -> str:
         lines += [f"![{n}](examples/nvs_{n}.png)" for n in nvs] + [""]
     lines += ["Full results: `results.csv`, `results.json`."]
     return "\n".join(lines) + "\n"
+
+
+def _imported_lines(meta) -> list[str]:
+    if not meta["imported"]:
+        return []
+    files = "; ".join(f"{n} from `{path}`" for path, n in meta["imported"].items())
+    return [f"Evaluations run elsewhere, read back from results files (matched by stage key): {files}.", ""]
 
 
 def _md_table_to_html(table: str) -> str:
@@ -476,6 +507,8 @@ def _html(recipe, tables, rows, meta, plots, examples, nvs) -> str:
             parts.append(f"<p>{html.escape(line).replace('`', '')}</p>")
     if meta["missing"]:
         parts.append(f"<p>Not run yet: {html.escape(', '.join(meta['missing']))}</p>")
+    for line in _imported_lines(meta)[:1]:
+        parts.append(f"<p>{html.escape(line).replace('`', '')}</p>")
     domain = _domain_lines(meta)
     if domain:
         parts.append("<h2>Domain gap</h2>" + "".join(f"<p>{html.escape(l).replace('**', '')}</p>" for l in domain[2:] if l))

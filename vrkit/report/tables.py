@@ -4,7 +4,7 @@ comparisons, and the CSV / JSON / Markdown tables.
 One row per evaluate stage (per seed)::
 
     row=seed, seed, split, experiment, kind, method, fraction, rig, <delta columns in recipe units>,
-    iou, iou/<class>..., frames, gap_recovered
+    iou, iou/<class>..., frames, key (the evaluate stage's), gap_recovered
 
 and one summary row per cell (method and rig, test split), with the mean over seeds in ``iou``
 and ``gap_recovered`` and their spread beside them (:func:`summarize_rows`; the interval is
@@ -78,6 +78,8 @@ def make_rows(evaluations: Sequence[tuple[Mapping[str, Any], Mapping[str, Any]]]
             for cls, v in per_class.items():
                 row[f"iou/{cls}"] = float(v)
         row["frames"] = int(metrics.get("frames", 0))
+        if info.get("key"):  # the evaluate stage's key: another run's report can match this row (vrkit.report.imported)
+            row["key"] = info["key"]
         rows.append(row)
     order = {r: i for i, r in enumerate(rig_order)}
     rows.sort(key=lambda r: (order.get(r["rig"], len(order)), r["seed"]))

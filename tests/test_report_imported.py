@@ -1,0 +1,152 @@
+"""``vrkit report --results``: evaluations run elsewhere count in a report, matched by stage key."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from test_runner import RECIPE, load, make_registry
+from vrkit.errors import ConfigError
+from vrkit.report import write_report
+from vrkit.runner import execute
+
+SMALL = ["experiments=[{kind: source}, {kind: nvs, synthesizer: boring, fractions: [0.5]}, {kind: oracle}]",
+         "rigs.sweeps=[{pitch: [4]}]"]
+
+
+@pytest.fixture(scope="module")
+def two_machines(tmp_path_factory) -> tuple[Path, Path, Path]:
+    """Seed 0 run in one folder, seed 1 in another (two machines that share no storage), and the
+    recipe file; each folder holds only its own seed's stages."""
+    tmp = tmp_path_factory.mktemp("machines")
+    recipe_file = tmp / "r.yaml"
+    recipe_file.write_text(RECIPE)
+    folders = []
+    for seed in (0, 1):
+        recipe, plan = load(recipe_file, [*SMALL, f"seeds=[{seed}]"])
+        execute(plan, recipe, tmp / f"seed{seed}", quiet=True)
+        folders.append(tmp / f"seed{seed}")
+    return recipe_file, folders[0], folders[1]
+
+
+def _report(machines, out, results=(), overrides=()):
+    """The two-seed report written into ``out``, reading seed 1's machine's stage store."""
+    recipe_file, _, seed1 = machines
+    recipe, plan = load(recipe_file, [*SMALL, "seeds=[0,1]", f"outputs.stages={seed1 / 'stages'}", *overrides])
+    return write_report(plan, recipe, out, results=results)
+
+
+def _seed_rows(folder: Path) -> dict[str, float]:
+    rows = json.loads((folder / "results.json").read_text())["results"]
+    return {r["key"]: r["iou"] for r in rows if r["row"] == "seed"}
+
+
+def test_two_runs_of_one_seed_each_make_the_two_seed_report(two_machines, tmp_path, capsys):
+    _, seed0, seed1 = two_machines
+    assert {r["seed"] for r in json.loads((seed1 / "results.json").read_text())["results"]} == {1}
+    capsys.readouterr()
+    note = _report(two_machines, tmp_path / "both", [seed0 / "results.json"])
+    merged = json.loads((tmp_path / "both" / "results.json").read_text())
+    # every evaluation of the two-seed plan: seed 1's from the store, seed 0's from the file, same IoUs
+    assert not merged["missing"]
+    assert _seed_rows(tmp_path / "both") == {**_seed_rows(seed1), **_seed_rows(seed0)}
+    assert len(_seed_rows(tmp_path / "both")) == 2 * len(_seed_rows(seed0))
+    assert merged["imported"] == {str(seed0 / "results.json"): len(_seed_rows(seed0))}
+    # the summaries are over both seeds
+    cells = [r for r in merged["summary"] if r["method"] == "source"]
+    assert cells and all(r["n"] == 2 for r in cells)
+    assert "from 1 results file(s)" in note
+    assert "read back from results files" in (tmp_path / "both" / "report.md").read_text()
+    assert capsys.readouterr().err == ""
+    # without the file the same report lists seed 0 as not run yet
+    _report(two_machines, tmp_path / "one")
+    assert len(json.loads((tmp_path / "one" / "results.json").read_text())["missing"]) == len(_seed_rows(seed0))
+
+
+def test_results_of_other_settings_are_refused_and_nothing_is_written(two_machines, tmp_path):
+    _, seed0, _ = two_machines
+    out = tmp_path / "report"
+    with pytest.raises(ConfigError) as info:
+        _report(two_machines, out, [seed0 / "results.json"], ["train.lr=0.002"])
+    assert str(info.value) == (f"{seed0 / 'results.json'}: none of its {len(_seed_rows(seed0))} results is an evaluation of "
+                               "this recipe (their stage keys differ: another recipe, other settings, or another vrkit version)")
+    assert not out.exists()
+
+
+def _edited(seed0: Path, tmp_path: Path, edit) -> Path:
+    data = json.loads((seed0 / "results.json").read_text())
+    edit(data["results"])
+    path = tmp_path / "edited.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda rows: rows[0].update(rig="pitch+9"), "results[0].rig: 'pitch+9', but the row's stage key is the evaluation"),
+    (lambda rows: rows[0].update(seed=7), "results[0].seed: 7, but the row's stage key is the evaluation"),
+    (lambda rows: rows[0].update(iou=1.5), "results[0].iou: 1.5; expected an IoU between 0 and 1"),
+    (lambda rows: rows[0].update(iou=None), "results[0].iou: None; expected an IoU between 0 and 1"),
+    (lambda rows: rows[0].update(frames="six"), "results[0].frames: 'six'; expected a frame count"),
+    (lambda rows: rows[0].pop("key"), "results[0]: no stage key ('key')"),
+])
+def test_an_edited_row_is_refused_in_one_line(two_machines, tmp_path, edit, message):
+    _, seed0, _ = two_machines
+    path = _edited(seed0, tmp_path, edit)
+    with pytest.raises(ConfigError) as info:
+        _report(two_machines, tmp_path / "report", [path])
+    assert str(info.value).startswith(f"{path}: {message}") and "\n" not in str(info.value)
+    assert not (tmp_path / "report").exists()
+
+
+def test_two_files_that_disagree_on_one_evaluation_are_refused(two_machines, tmp_path):
+    _, seed0, _ = two_machines
+    path = _edited(seed0, tmp_path, lambda rows: rows[0].update(iou=rows[0]["iou"] / 2 + 0.01))
+    with pytest.raises(ConfigError, match=r"edited.json: results\[0\].iou: IoU .* but .*results.json has .* for the same evaluation"):
+        _report(two_machines, tmp_path / "report", [seed0 / "results.json", path])
+
+
+def test_the_stores_own_result_wins_and_a_disagreeing_file_is_reported(two_machines, tmp_path, capsys):
+    _, seed0, seed1 = two_machines
+    first = json.loads((seed1 / "results.json").read_text())["results"][0]
+    assert first["seed"] == 1
+    path = _edited(seed1, tmp_path, lambda rows: rows[0].update(iou=rows[0]["iou"] / 2 + 0.01))
+    capsys.readouterr()
+    _report(two_machines, tmp_path / "report", [path, seed0 / "results.json"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"vrkit: warning: {path}: ") and "the report uses the stage store's" in err[0]
+    assert _seed_rows(tmp_path / "report")[first["key"]] == first["iou"]
+
+
+def test_rows_of_seeds_the_recipe_does_not_run_are_left_out_with_a_warning(two_machines, tmp_path, capsys):
+    recipe_file, seed0, _ = two_machines
+    _report(two_machines, tmp_path / "merged", [seed0 / "results.json"])
+    both = tmp_path / "merged" / "results.json"  # seeds 0 and 1
+    recipe, plan = load(recipe_file, [*SMALL, "seeds=[0]"])
+    capsys.readouterr()
+    write_report(plan, recipe, tmp_path / "only0", results=[both])
+    n = len(_seed_rows(seed0))
+    assert capsys.readouterr().err.strip() == (f"vrkit: warning: {both}: {n} of its {2 * n} results are not evaluations of this "
+                                               "recipe (other seeds, settings or vrkit version); left out")
+    assert _seed_rows(tmp_path / "only0") == _seed_rows(seed0)
+
+
+def test_vrkit_report_command(two_machines, tmp_path, monkeypatch, capsys):
+    import vrkit.registry
+    from vrkit.cli.main import main
+
+    recipe_file, seed0, seed1 = two_machines
+    monkeypatch.setattr(vrkit.registry, "default_registry", make_registry)
+    sets = [a for o in [*SMALL, "seeds=[0,1]", f"outputs.stages={seed1 / 'stages'}"] for a in ("--set", o)]
+    capsys.readouterr()
+    assert main(["report", str(recipe_file), "--out", str(tmp_path / "r"), *sets, "--results", str(seed0 / "results.json")]) == 0
+    out = capsys.readouterr().out.strip()
+    assert out.startswith("vrkit report: ") and "over 2 seeds" in out and "not run yet" not in out
+    # a file that is not there: one line, exit 2, nothing written
+    assert main(["report", str(recipe_file), "--out", str(tmp_path / "new"), *sets, "--results", str(tmp_path / "no.json")]) == 2
+    assert capsys.readouterr().err.strip() == f"vrkit: error: {tmp_path / 'no.json'}: no such file"
+    assert not (tmp_path / "new").exists()
+    (tmp_path / "odd.json").write_text("[1, 2]")
+    assert main(["report", str(recipe_file), "--out", str(tmp_path / "new"), *sets, "--results", str(tmp_path / "odd.json")]) == 2
+    assert "is not a vrkit results.json" in capsys.readouterr().err
