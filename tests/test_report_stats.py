@@ -8,7 +8,7 @@ import math
 import pytest
 
 from vrkit.report import default_pairs, plot_series
-from vrkit.report.stats import paired_test, summarize, t_cdf, t_quantile
+from vrkit.report.stats import holm, paired_test, summarize, t_cdf, t_quantile
 from vrkit.report.tables import (
     compare_methods,
     make_rows,
@@ -163,3 +163,39 @@ def test_comparisons_pair_seeds_and_the_table_prints_intervals():
                            "lateral": 0} for r in summary], "pitch")
     x, y, half = next(p for p in series["source"] if p[0] == 2.0)
     assert y == pytest.approx(0.15) and half == pytest.approx(s["half_width"])
+
+
+def test_holm_adjusts_known_p_values():
+    # sorted 0.005, 0.01, 0.03, 0.04 of m = 4: 4 * 0.005, 3 * 0.01, max(2 * 0.03, .), max(1 * 0.04, 0.06)
+    assert holm([0.01, 0.04, 0.03, 0.005, None]) == pytest.approx([0.03, 0.06, 0.06, 0.02, None])
+    assert holm([0.5, 0.9]) == [1.0, 1.0]  # capped at 1
+    assert holm([0.02]) == [0.02] and holm([None, None]) == [None, None] and holm([]) == []
+    # never below the raw p-value, never above Bonferroni's m * p
+    ps = [0.001, 0.2, 0.013, 0.04, 0.0301, 0.7]
+    for p, adjusted in zip(ps, holm(ps)):
+        assert p <= adjusted <= min(1.0, len(ps) * p)
+
+
+def test_the_report_adjusts_every_paired_test_it_runs():
+    from types import SimpleNamespace
+
+    from vrkit.report import _comparison_table, summarize_study
+
+    rows, *_ = _study()
+    # two more methods on the target and a second target, so that the report runs several tests
+    more = [(_info(exp, kind, rig, seed), {"iou": iou + 0.01 * seed * (1 if exp == "aug" else -1)})
+            for seed in (0, 1, 2) for exp, kind, rig, iou in
+            (("aug", "extrinsic_aug", "t", 0.16), ("star", "source_star", "t", 0.14), ("source", "source", "u", 0.1),
+             ("oracle", "oracle", "u", 0.3), ("aug", "extrinsic_aug", "u", 0.2), ("star", "source_star", "u", 0.12))]
+    rows = make_rows([*[({**{k: r[k] for k in ("experiment", "kind", "rig", "fraction", "seed", "split")}, "deltas": {}},
+                         {"iou": r["iou"]}) for r in rows], *more], ["source", "t", "u"])
+    study = summarize_study(SimpleNamespace(target_names=["t", "u"]), rows)
+    tested = [c for c in study["comparisons"] if c["p"] is not None]
+    assert len(tested) >= 5
+    assert [c["p_holm"] for c in tested] == pytest.approx(holm([c["p"] for c in tested]))
+    # nvs@val beats source on every seed (0.10, 0.05, 0.10): p < 0.05 alone, but not over all the tests
+    c = next(c for c in tested if (c["a"], c["b"], c["rig"]) == ("nvs@val", "source", "t"))
+    assert c["significant"] and c["p"] < 0.05 and not c["significant_holm"] and c["p_holm"] > 0.05
+    table = _comparison_table(study["comparisons"])
+    assert f"| p, Holm over {len(tested)} tests | significant after Holm |" in table.splitlines()[0]
+    assert f"| {c['p']:.3f} | yes | {c['p_holm']:.3f} | no |" in table

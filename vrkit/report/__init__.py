@@ -30,7 +30,7 @@ from vrkit.recipes.plan import TRAIN_DATA
 from vrkit.recipes.schema import DELTA_NAMES
 from vrkit.report.figures import bev_picture, camera_picture, delta_plot, example_row, png
 from vrkit.report.imported import agrees, read_results
-from vrkit.report.stats import INTERVAL_METHOD, TEST_METHOD, paired_test
+from vrkit.report.stats import ALPHA, FAMILY_METHOD, INTERVAL_METHOD, TEST_METHOD, holm, paired_test
 from vrkit.report.tables import (
     VAL_BEST,
     clean_rows,
@@ -215,7 +215,7 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
     meta = {
         "recipe": recipe.name,
         "seeds": list(recipe.seeds),
-        "statistics": {"interval": INTERVAL_METHOD, "test": TEST_METHOD,
+        "statistics": {"interval": INTERVAL_METHOD, "test": TEST_METHOD, "multiple_comparisons": FAMILY_METHOD,
                        "gap_recovered": "computed per seed from that seed's source and oracle, then summarised",
                        "fraction_choice": "per NVS experiment and target, the fraction with the best mean IoU on "
                                           "data.val_split (never the test split)"},
@@ -308,6 +308,8 @@ def summarize_study(recipe: Recipe, rows: list[dict]) -> dict[str, Any]:
                 if seeds:
                     test = paired_test([ga["per_seed"][s] for s in seeds], [gb["per_seed"][s] for s in seeds])
                     comparisons.append({"rig": name, "a": a, "b": b, "seeds": seeds, **test})
+    for c, adjusted in zip(comparisons, holm([c["p"] for c in comparisons])):
+        c["p_holm"], c["significant_holm"] = adjusted, adjusted is not None and adjusted < ALPHA
     return {"summary": summary, "shown": shown, "fraction_rows": per_fraction, "fraction_choice": choice,
             "fraction_choice_list": [{"experiment": e, "rig": r, "fraction": f} for (e, r), f in choice.items()],
             "mean_gap": gaps,
@@ -326,14 +328,18 @@ def _choice_table(choice: dict) -> str:
 def _comparison_table(comparisons: list[dict]) -> str:
     if not any(c["n"] >= 2 for c in comparisons):
         return ""
-    lines = ["| rig | method | against | seeds | mean difference (95% interval) | p | significant |", "|---|---|---|---|---|---|---|"]
+    tested = sum(1 for c in comparisons if c.get("p_holm") is not None)
+    lines = [f"| rig | method | against | seeds | mean difference (95% interval) | p | significant | p, Holm over {tested} tests "
+             "| significant after Holm |", "|---|---|---|---|---|---|---|---|---|"]
     for c in comparisons:
         if c["n"] < 2:
             continue
         pct = c["rig"] in ("mean gap", "total gap")
         scale, unit = (100, " pp") if pct else (1, "")
         diff = f"{scale * c['mean_diff']:+.{0 if pct else 3}f}{unit} ({scale * c['ci_low']:+.{0 if pct else 3}f}, {scale * c['ci_high']:+.{0 if pct else 3}f})"
-        lines.append(f"| {c['rig']} | {c['a']} | {c['b']} | {c['n']} | {diff} | {c['p']:.3f} | {'yes' if c['significant'] else 'no'} |")
+        holm_p = "" if c.get("p_holm") is None else f"{c['p_holm']:.3f}"
+        lines.append(f"| {c['rig']} | {c['a']} | {c['b']} | {c['n']} | {diff} | {c['p']:.3f} | {'yes' if c['significant'] else 'no'} "
+                     f"| {holm_p} | {'yes' if c.get('significant_holm') else 'no'} |")
     return "\n".join(lines)
 
 
@@ -439,7 +445,8 @@ def _statistics_lines(recipe: Recipe, tables: dict) -> list[str]:
     if tables["comparisons"]:
         lines += ["## Paired comparisons", "",
                   f"Test: {TEST_METHOD}. Differences are `method` minus `against` in IoU (mean and total gap: in percentage "
-                  "points of the gap share). With three seeds a difference needs to be large and consistent to be significant.", "",
+                  "points of the gap share). With three seeds a difference needs to be large and consistent to be significant. "
+                  f"The report runs many tests, so some fall below 5% by chance; the last columns use {FAMILY_METHOD}.", "",
                   tables["comparisons"], ""]
     return lines
 

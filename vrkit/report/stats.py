@@ -10,6 +10,11 @@ Why a paired test: two methods trained with the same seed share that seed's sour
 initialisation and batch order, so their difference per seed removes the part of the spread they
 have in common. The test is two-sided at :data:`ALPHA`.
 
+Why an adjustment as well: a report of six targets and six methods runs some fifty tests, so
+about three come out below 5% by chance alone. :func:`holm` adjusts the p-values over all of
+them (Holm 1979: valid under any dependence between the tests, and never less powerful than
+Bonferroni); the report shows both, and a difference is a finding only if it survives it.
+
 Everything here is plain Python (no SciPy): the Student-t distribution comes from the
 regularised incomplete beta function, evaluated by its continued fraction.
 
@@ -24,13 +29,16 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
-__all__ = ["ALPHA", "CONFIDENCE", "INTERVAL_METHOD", "TEST_METHOD", "summarize", "paired_test", "t_cdf", "t_quantile"]
+__all__ = ["ALPHA", "CONFIDENCE", "INTERVAL_METHOD", "TEST_METHOD", "FAMILY_METHOD", "summarize", "paired_test", "holm",
+           "t_cdf", "t_quantile"]
 
 #: Two-sided level of the interval (95%) and of the paired test (5%).
 CONFIDENCE = 0.95
 ALPHA = 1.0 - CONFIDENCE
 INTERVAL_METHOD = "95% Student-t interval over seeds (mean ± t(0.975, n-1) · sd / √n)"
 TEST_METHOD = "two-sided paired t-test over seeds at the 5% level (per-seed differences of IoU)"
+FAMILY_METHOD = ("Holm's step-down adjustment of the p-values over every paired test in the report, so that the "
+                 "chance of any false 'significant' among them stays at 5%")
 
 
 def _betacf(a: float, b: float, x: float) -> float:
@@ -146,4 +154,25 @@ def paired_test(a: Sequence[float], b: Sequence[float]) -> dict[str, float | int
     t = mean / (std / math.sqrt(n))
     p = 2.0 * (1.0 - t_cdf(abs(t), n - 1))
     out.update(t=t, p=p, significant=p < ALPHA)
+    return out
+
+
+def holm(pvalues: Sequence[float | None]) -> list[float | None]:
+    """Holm's step-down adjusted p-values, in the order given (None stays None and is not counted).
+
+    With the m p-values sorted, p_(1) <= ... <= p_(m), the adjusted value of p_(k) is
+    max over j <= k of min(1, (m - j + 1) p_(j)): rejecting where it is below alpha keeps the
+    family-wise error rate at alpha.
+
+    Example:
+        >>> holm([0.01, 0.04, 0.03, 0.005, None])
+        [0.03, 0.06, 0.06, 0.02, None]
+    """
+    indexed = sorted((float(p), i) for i, p in enumerate(pvalues) if p is not None)
+    m = len(indexed)
+    out: list[float | None] = [None] * len(pvalues)
+    running = 0.0
+    for k, (p, i) in enumerate(indexed):
+        running = max(running, min(1.0, (m - k) * p))
+        out[i] = running
     return out
