@@ -150,3 +150,21 @@ def test_vrkit_report_command(two_machines, tmp_path, monkeypatch, capsys):
     (tmp_path / "odd.json").write_text("[1, 2]")
     assert main(["report", str(recipe_file), "--out", str(tmp_path / "new"), *sets, "--results", str(tmp_path / "odd.json")]) == 2
     assert "is not a vrkit results.json" in capsys.readouterr().err
+
+
+def test_a_results_file_without_per_seed_rows_and_a_foreign_folder_are_refused(two_machines, tmp_path, monkeypatch, capsys):
+    import vrkit.registry
+    from vrkit.cli.main import main
+
+    recipe_file, seed0, seed1 = two_machines
+    summaries = _edited(seed0, tmp_path, lambda rows: [r.update(row="summary") for r in rows])
+    with pytest.raises(ConfigError, match=r"edited.json: holds no per-seed results \(rows with row: seed\) among its \d+ rows$"):
+        _report(two_machines, tmp_path / "report", [summaries])
+    monkeypatch.setattr(vrkit.registry, "default_registry", make_registry)
+    sets = [a for o in [*SMALL, f"outputs.stages={seed1 / 'stages'}"] for a in ("--set", o)]
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("mine")
+    capsys.readouterr()
+    assert main(["report", str(recipe_file), "--out", str(tmp_path / "mine"), *sets]) == 2
+    assert "holds files vrkit did not write ('notes.txt')" in capsys.readouterr().err
+    assert sorted(p.name for p in (tmp_path / "mine").iterdir()) == ["notes.txt"]

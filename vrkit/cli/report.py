@@ -20,6 +20,7 @@ from pathlib import Path
 
 from vrkit.cli import check_output_folder
 from vrkit.recipes import build_plan, load_recipe
+from vrkit.runner import check_run_folder
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -43,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
     recipe = load_recipe(args.recipe, overrides)
     out = Path(recipe.outputs.dir)
     check_output_folder(out, "--out" if args.out else "outputs.dir")
+    check_run_folder(out)  # the report's files go beside a run's, never into someone's folder
     plan = build_plan(recipe)
     print(f"vrkit report: {write_report(plan, recipe, out, results=args.results)}")
     return 0

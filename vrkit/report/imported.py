@@ -70,7 +70,7 @@ def read_results(paths: Sequence[str | Path], evaluations: Mapping[str, Mapping[
                                   f"has {earlier.metrics['iou']:.6f} for the same evaluation", file=where, key=f"results[{i}].iou")
             found.setdefault(key, result)
             matched += 1
-        if rows and not matched:
+        if not matched:
             raise ConfigError(f"none of its {len(rows)} results is an evaluation of this recipe (their stage keys "
                               "differ: another recipe, other settings, or another vrkit version)", file=where)
         if matched < len(rows):
@@ -95,7 +95,10 @@ def _seed_rows(path: Path) -> list[dict[str, Any]]:
     results = data.get("results") if isinstance(data, dict) else None
     if not isinstance(results, list) or not all(isinstance(r, dict) for r in results):
         raise ConfigError("is not a vrkit results.json (expected an object with a 'results' list of rows)", file=str(path))
-    return [r for r in results if r.get("row") == "seed"]
+    rows = [r for r in results if r.get("row") == "seed"]
+    if not rows:
+        raise ConfigError(f"holds no per-seed results (rows with row: seed) among its {len(results)} rows", file=str(path))
+    return rows
 
 
 def _check_row(row: Mapping[str, Any], info: Mapping[str, Any], path: str, where: str) -> None:

@@ -35,7 +35,7 @@ from vrkit.runner.progress import Progress, format_seconds
 from vrkit.runner.store import LOCKS, OutputError, StageStore, os_error
 from vrkit.runner.stages import RUNNERS, StageContext
 
-__all__ = ["execute", "StageStore", "OutputError", "stage_folders", "RunSummary"]
+__all__ = ["execute", "StageStore", "OutputError", "stage_folders", "RunSummary", "check_run_folder"]
 
 STAGES_DIR = "stages"
 
@@ -76,7 +76,7 @@ def _refuse_foreign(folder: Path, vrkits: Callable[[str], bool], what: str, earl
                           f"{earlier}", key=key)
 
 
-def _check_run_folder(out: Path) -> None:
+def check_run_folder(out: Path) -> None:
     """Refuse an output folder that holds files vrkit did not write (``--out /``, a home folder)."""
     _refuse_foreign(out, lambda name: name in RUN_FOLDER_ENTRIES or (name.startswith(".") and name.endswith(".tmp")),
                     "output folder", "an earlier run's folder", "outputs.dir")
@@ -132,7 +132,7 @@ def execute(
     """
     out = Path(out_dir)
     jobs = default_jobs() if jobs is None else jobs  # a bad $VRKIT_JOBS is refused before anything is written
-    _check_run_folder(out)
+    check_run_folder(out)
     stages = stages_dir(recipe, out)
     _check_stage_folder(stages)
     store = StageStore(stages)
