@@ -261,10 +261,9 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
     if recipe.outputs.html:
         _write(out / "report.html", _html(recipe, tables, rows, meta, plots, examples, nvs))
     missing = f", {len(found['missing'])} evaluations not run yet" if found["missing"] else ""
-    if found["imported"]:
-        missing += f", {sum(found['imported'].values())} of them from {len(found['imported'])} results file(s)"
     seeds = f" over {len(recipe.seeds)} seeds" if len(recipe.seeds) > 1 else ""
-    return f"{len(rows)} results{seeds}{missing}; report in {out / 'report.md'}"
+    read = f" ({sum(found['imported'].values())} read from {len(found['imported'])} results file(s))" if found["imported"] else ""
+    return f"{len(rows)} results{seeds}{read}{missing}; report in {out / 'report.md'}"
 
 
 def _has_gap(rows: list[dict]) -> bool:
