@@ -25,3 +25,11 @@ train:
   # model, seed 0, one-cycle. Validation IoU at 700 steps: lr 1e-3 0.171, 3e-3 0.132, 1e-2 0.130;
   # at lr 1e-3, 1000 steps 0.165. One training takes about 260 s here (LSS: about 110 s).
   lr: 1.0e-3
+
+trainer:
+  # Pinned, not `auto`: this table takes longer than one session on two cores (45 trainings per
+  # seed), so its seeds are run on whichever machine a session gets, and `vrkit report --results`
+  # joins them. `auto` resolves to bf16-mixed on a CPU with AMX and to float32 on one without,
+  # which are different stage keys, so seeds from two such machines would never join. Float32 is
+  # the same computation on both. (The learning rate above was chosen in bf16-mixed.)
+  precision: 32-true
