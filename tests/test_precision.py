@@ -92,3 +92,20 @@ def test_the_plan_trains_a_float32_model_in_float32_under_auto(recipe_file, monk
     monkeypatch.setattr(model_cls, "mixed_precision", False, raising=False)
     plan = plan_of(recipe_file, ["trainer.precision=auto"])
     assert plan["train/source"].inputs["trainer"]["precision"] == "32-true"
+
+
+def test_cvt_table1_trains_the_same_stages_on_cpus_with_and_without_bfloat16(monkeypatch):
+    # Its seeds are run a session at a time on whatever machine a session gets, and joined by
+    # stage key (vrkit report --results): so its recipe pins the precision rather than say auto.
+    from pathlib import Path
+
+    from vrkit.recipes import build_plan, load_recipe
+
+    path = Path(__file__).resolve().parents[1] / "recipes" / "paper_table1_cvt.yaml"
+    keys = []
+    for native in (True, False):
+        monkeypatch.setattr(precision, "native_bf16", lambda accelerator, n=native: n)
+        plan = build_plan(load_recipe(path, ["seeds=[0]"]))
+        keys.append({s.id: s.key for s in plan})
+        assert plan["train/source"].inputs["trainer"]["precision"] == "32-true"
+    assert keys[0] == keys[1]
