@@ -189,7 +189,7 @@ def test_the_report_adjusts_every_paired_test_it_runs():
              ("oracle", "oracle", "u", 0.3), ("aug", "extrinsic_aug", "u", 0.2), ("star", "source_star", "u", 0.12))]
     rows = make_rows([*[({**{k: r[k] for k in ("experiment", "kind", "rig", "fraction", "seed", "split")}, "deltas": {}},
                          {"iou": r["iou"]}) for r in rows], *more], ["source", "t", "u"])
-    study = summarize_study(SimpleNamespace(target_names=["t", "u"]), rows)
+    study = summarize_study(SimpleNamespace(target_names=["t", "u"], experiments=(), seeds=(0, 1, 2)), rows)
     tested = [c for c in study["comparisons"] if c["p"] is not None]
     assert len(tested) >= 5
     assert [c["p_holm"] for c in tested] == pytest.approx(holm([c["p"] for c in tested]))
@@ -199,3 +199,14 @@ def test_the_report_adjusts_every_paired_test_it_runs():
     table = _comparison_table(study["comparisons"])
     assert f"| p, Holm over {len(tested)} tests | significant after Holm |" in table.splitlines()[0]
     assert f"| {c['p']:.3f} | yes | {c['p_holm']:.3f} | no |" in table
+
+
+def test_no_fraction_is_picked_before_every_fraction_is_evaluated_on_every_seed():
+    rows, *_ = _study()  # fractions 0.25 and 1.0, seeds 0-2: the validation split prefers 0.25
+    assert select_fractions(rows, {"nvs": [0.25, 1.0]}, [0, 1, 2]) == {("nvs", "t"): 0.25}
+    # the recipe sweeps a third fraction, not evaluated yet: no pick among the two finished
+    assert select_fractions(rows, {"nvs": [0.25, 0.5, 1.0]}, [0, 1, 2]) == {}
+    # or runs a seed whose validation rows are not in yet
+    assert select_fractions(rows, {"nvs": [0.25, 1.0]}, [0, 1, 2, 3]) == {}
+    unfinished = [r for r in rows if not (r["split"] == "val" and r["fraction"] == 1.0 and r["seed"] == 2)]
+    assert select_fractions(unfinished, {"nvs": [0.25, 1.0]}, [0, 1, 2]) == {}

@@ -290,7 +290,8 @@ def summarize_study(recipe: Recipe, rows: list[dict]) -> dict[str, Any]:
     ``fraction_rows``: the per-fraction cells left out of it; ``fraction_choice``; ``mean_gap``
     and ``total_gap`` per method; ``comparisons``: paired tests per rig and on both gaps over the targets.
     """
-    choice = select_fractions(rows)
+    swept = {e.name: e.fractions for e in recipe.experiments if e.kind == "nvs" and len(e.fractions) > 1}
+    choice = select_fractions(rows, swept, recipe.seeds)
     full = with_val_choice(rows, choice)
     summary = summarize_rows(full)
     chosen_exps = {exp for exp, _ in choice}

@@ -106,20 +106,29 @@ def add_gap(rows: list[ResultRow]) -> list[ResultRow]:
 VAL_BEST = "val"
 
 
-def select_fractions(rows: Sequence[ResultRow]) -> dict[tuple[str, str], float]:
+def select_fractions(rows: Sequence[ResultRow], fractions: Mapping[str, Sequence[float]] | None = None,
+                     seeds: Sequence[int] | None = None) -> dict[tuple[str, str], float]:
     """``{(experiment, rig): fraction}``: per NVS experiment and rig, the fraction whose model has
     the best mean IoU over seeds on the validation split (ties: the smaller fraction).
 
-    Only ``split == "val"`` rows are read: the test split never chooses anything.
+    Only ``split == "val"`` rows are read: the test split never chooses anything. Given the
+    recipe's ``fractions`` per experiment and its ``seeds``, a cell is chosen only once every one
+    of its fractions is evaluated on every seed: a pick among the fractions finished so far is
+    not the experiment's pick, and would change as the run goes on.
     """
-    scores: dict[tuple[str, str], dict[float, list[float]]] = {}
+    scores: dict[tuple[str, str], dict[float, dict[int, float]]] = {}
     for r in rows:
         if r.get("split") == "val" and r["kind"] == "nvs" and r.get("fraction") is not None:
-            scores.setdefault((r["experiment"], r["rig"]), {}).setdefault(float(r["fraction"]), []).append(r["iou"])
+            cell = scores.setdefault((r["experiment"], r["rig"]), {})
+            cell.setdefault(float(r["fraction"]), {})[int(r.get("seed", 0))] = r["iou"]
     choice = {}
-    for cell, by_fraction in scores.items():
+    for (experiment, rig), by_fraction in scores.items():
+        if fractions is not None and experiment in fractions:
+            want = {float(f) for f in fractions[experiment]}
+            if set(by_fraction) != want or (seeds is not None and any(set(by_fraction[f]) != set(seeds) for f in want)):
+                continue  # not finished: no pick yet
         if len(by_fraction) > 1:
-            choice[cell] = max(sorted(by_fraction), key=lambda f: math.fsum(by_fraction[f]) / len(by_fraction[f]))
+            choice[(experiment, rig)] = max(sorted(by_fraction), key=lambda f: math.fsum(by_fraction[f].values()) / len(by_fraction[f]))
     return choice
 
 
