@@ -48,7 +48,7 @@ from vrkit.report.tables import (
 
 __all__ = ["write_report", "collect", "plot_series"]
 
-def collect(recipe: Recipe, out: Path, results: Sequence[str | Path] = (), warn=None) -> dict[str, Any]:
+def collect(recipe: Recipe, out: Path, results: Sequence[str | Path] = ()) -> dict[str, Any]:
     """Finished evaluate, train and transform stages of ``recipe``'s full plan, in the stage store
     of the run folder ``out`` (``outputs.stages`` when the recipe names a shared one).
 
@@ -58,7 +58,9 @@ def collect(recipe: Recipe, out: Path, results: Sequence[str | Path] = (), warn=
     from vrkit.runner import stages_dir
     from vrkit.runner.store import StageStore
 
-    warn = warn or (lambda line: print(line, file=sys.stderr))
+    def warn(line: str) -> None:
+        print(line, file=sys.stderr)
+
     plan = build_plan(recipe)
     store = StageStore(stages_dir(recipe, out))
     imported = read_results(results, {s.key: s.info for s in plan if s.kind == "evaluate"}, warn)

@@ -21,11 +21,9 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from vrkit.errors import ConfigError
+from vrkit.report.tables import KEY_FIELD
 
-__all__ = ["ImportedResult", "read_results", "KEY_FIELD"]
-
-#: The per-seed row field holding the evaluate stage's key.
-KEY_FIELD = "key"
+__all__ = ["ImportedResult", "read_results", "agrees"]
 #: IoUs that differ by more than this between a file and the store are reported.
 AGREE = 1e-6
 
@@ -65,7 +63,7 @@ def read_results(paths: Sequence[str | Path], evaluations: Mapping[str, Mapping[
             _check_row(row, info, where, f"results[{i}]")
             result = ImportedResult(_metrics(row, where, f"results[{i}]"), where)
             earlier = found.get(key)
-            if earlier is not None and abs(earlier.metrics["iou"] - result.metrics["iou"]) > AGREE:
+            if earlier is not None and not agrees(earlier, result.metrics):
                 raise ConfigError(f"IoU {result.metrics['iou']:.6f} for {_describe(info)}, but {earlier.source} "
                                   f"has {earlier.metrics['iou']:.6f} for the same evaluation", file=where, key=f"results[{i}].iou")
             found.setdefault(key, result)
@@ -80,6 +78,7 @@ def read_results(paths: Sequence[str | Path], evaluations: Mapping[str, Mapping[
 
 
 def agrees(imported: ImportedResult, metrics: Mapping[str, Any]) -> bool:
+    """Whether ``metrics`` (a stage's, or another file's) has the same IoU as ``imported``, within :data:`AGREE`."""
     return abs(float(metrics["iou"]) - imported.metrics["iou"]) <= AGREE
 
 

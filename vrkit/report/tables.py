@@ -37,10 +37,12 @@ from vrkit.recipes.schema import DELTA_NAMES
 from vrkit.report.stats import paired_test, summarize
 from vrkit.rig.rig import deltas_to_recipe
 
-__all__ = ["ResultRow", "make_rows", "add_gap", "rows_to_csv", "rows_to_json", "markdown_table", "MIN_GAP", "method_name",
+__all__ = ["ResultRow", "make_rows", "add_gap", "rows_to_csv", "rows_to_json", "markdown_table", "MIN_GAP", "KEY_FIELD", "method_name",
            "summarize_rows", "clean_rows", "select_fractions", "with_val_choice", "mean_gaps", "total_gaps", "compare_methods", "VAL_BEST",
            "plus_minus"]
 
+#: The per-seed row field holding the evaluate stage's key.
+KEY_FIELD = "key"
 #: Oracle-minus-source IoU below which the recovered share is not reported.
 MIN_GAP = 0.01
 
@@ -79,7 +81,7 @@ def make_rows(evaluations: Sequence[tuple[Mapping[str, Any], Mapping[str, Any]]]
                 row[f"iou/{cls}"] = float(v)
         row["frames"] = int(metrics.get("frames", 0))
         if info.get("key"):  # the evaluate stage's key: another run's report can match this row (vrkit.report.imported)
-            row["key"] = info["key"]
+            row[KEY_FIELD] = info["key"]
         rows.append(row)
     order = {r: i for i, r in enumerate(rig_order)}
     rows.sort(key=lambda r: (order.get(r["rig"], len(order)), r["seed"]))
