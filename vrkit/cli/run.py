@@ -48,6 +48,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--json", action="store_true", help="with --plan: print the plan as one JSON object")
     parser.add_argument("--schema", action="store_true", help="print the recipe reference (every field) and exit")
     parser.add_argument("--jobs", type=int, metavar="N", help="processes that render frames (default: $VRKIT_JOBS, else one per CPU, up to 8)")
+    parser.add_argument("--parallel", type=int, metavar="N",
+                        help="compute up to N stages at once, each in a worker process with 1/N of the CPU threads, "
+                        "as their inputs finish (default 1)")
     return parser
 
 
@@ -58,9 +61,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.recipe:
         print("vrkit run: error: a RECIPE file is required (or --schema for the reference)", file=sys.stderr)
         return 2
-    if args.jobs is not None and args.jobs < 1:
-        print(f"vrkit run: error: --jobs must be at least 1, got {args.jobs}", file=sys.stderr)
-        return 2
+    for flag, value in (("--jobs", args.jobs), ("--parallel", args.parallel)):
+        if value is not None and value < 1:
+            print(f"vrkit run: error: {flag} must be at least 1, got {value}", file=sys.stderr)
+            return 2
     overrides = list(args.overrides)
     if args.out:
         overrides.append(f"outputs.dir={json.dumps(args.out)}")  # a JSON string is a YAML scalar: no surprises
@@ -88,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    extra = {} if args.jobs is None else {"jobs": args.jobs}  # an executor hook need not know --jobs unless it is used
+    # An executor hook need not know --jobs or --parallel unless they are used.
+    extra = {name: value for name, value in (("jobs", args.jobs), ("parallel", args.parallel)) if value is not None}
     result = runner.execute(plan, recipe, Path(recipe.outputs.dir), **extra)
     return int(result or 0)

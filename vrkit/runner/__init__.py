@@ -107,6 +107,7 @@ def execute(
     stream: Any = None,
     force: Sequence[str] = (),
     jobs: int | None = None,
+    parallel: int = 1,
 ) -> RunSummary:
     """Run the stages of ``plan`` for ``recipe``, writing into ``out_dir``.
 
@@ -121,6 +122,8 @@ def execute(
         force: ids of stages to redo even when finished.
         jobs: processes that render the prepare stages' frames, scene by scene, before the stages
             run (default :func:`default_jobs`: ``$VRKIT_JOBS``, else one per CPU, up to 8); 1 renders here.
+        parallel: stages computed at once, each in a worker process, as soon as their inputs are
+            finished (:mod:`vrkit.runner.parallel`); 1 computes them here, one after another.
 
     Returns:
         a :class:`RunSummary` (``int()`` is the exit status, 0).
@@ -175,13 +178,19 @@ def execute(
     # a shared one that cannot be written must not leave an empty run folder either.
     _check_writable(stages)
     _check_writable(out)
-    progress = Progress([s.kind for s in todo], stream=stream, quiet=quiet)
+    progress = Progress([s.kind for s in todo], stream=stream, quiet=quiet, parallel=parallel)
     if reused and not quiet:
         progress._print(f"{len(reused)} of {len(plan)} stages already done in {stages}; {len(todo)} to run")
     ran: list[str] = []
     t0 = time.perf_counter()
     _render_ahead(recipe, todo, adapters, progress, jobs)
+    computing = [s for s in todo if s.kind != "report"]
+    in_parallel = parallel > 1 and len(computing) > 1
+    if in_parallel:
+        _compute_in_parallel(computing, recipe, store, out, folders, progress, parallel, quiet, ran, reused)
     for stage in todo:
+        if in_parallel and stage.kind != "report":
+            continue  # computed above
         progress.start(stage.id, stage.kind)
         start = time.perf_counter()
         if stage.kind == "report":
@@ -194,16 +203,54 @@ def execute(
             continue
         folders[stage.id], computed = store.run(stage.kind, stage.id, stage.key,
                                                 functools.partial(_compute, recipe, stage, folders, progress, adapters, out))
-        if computed:
-            ran.append(stage.id)
-            progress.finish(stage.kind, time.perf_counter() - start)
-        else:  # another run of the same recipe computed it while this one waited
-            reused.append(stage.id)
-            progress.finish(stage.kind, time.perf_counter() - start, "computed by another run, reused")
+        _count(stage, computed, time.perf_counter() - start, progress, ran, reused)
     total = time.perf_counter() - t0
     if not quiet:
         progress._print(f"finished {len(ran)} stage(s), reused {len(reused)}, in {format_seconds(total)}; outputs in {out}")
     return RunSummary(ran=ran, reused=reused, seconds=total)
+
+
+def _count(stage: Stage, computed: bool, seconds: float, progress: Progress, ran: list[str], reused: list[str],
+           named: bool = False) -> None:
+    """Book a finished stage as run here, or as reused when another run computed it while this one waited."""
+    (ran if computed else reused).append(stage.id)
+    progress.finish(stage.kind, seconds, "" if computed else "computed by another run, reused",
+                    stage_id=stage.id if named else "")
+
+
+def _compute_in_parallel(stages: Sequence[Stage], recipe: Recipe, store: StageStore, out: Path, folders: dict[str, Path],
+                         progress: Progress, parallel: int, quiet: bool, ran: list[str], reused: list[str]) -> None:
+    """``--parallel``: compute ``stages`` in worker processes, each as soon as its inputs are finished."""
+    from vrkit.runner.parallel import compute_in_worker, run_ready_stages, start_workers, stop_workers
+
+    started: dict[str, float] = {}
+
+    def begin(stage: Stage) -> None:
+        started[stage.id] = time.perf_counter()
+        progress.start(stage.id, stage.kind)
+
+    def end(stage: Stage, folder: Path, computed: bool) -> None:
+        _count(stage, computed, time.perf_counter() - started[stage.id], progress, ran, reused, named=True)
+
+    def failed(stage: Stage, err: BaseException, running: Sequence[Stage]) -> None:
+        if running:  # the error line itself comes once they are done, which may take a while
+            progress._print(f"vrkit: stage {stage.id} failed; waiting for the {len(running)} stage(s) running beside it "
+                            f"to finish ({', '.join(s.id for s in running)}), then stopping")
+
+    pool = start_workers(parallel, PARALLEL_CONTEXT)
+    try:
+        run_ready_stages(stages, folders,
+                         lambda stage, deps: pool.submit(compute_in_worker, recipe, stage, deps, store.root, out, quiet),
+                         parallel, on_start=begin, on_finish=end, on_failure=failed)
+    except KeyboardInterrupt:
+        stop_workers(pool)  # what they were writing is left in .tmp folders, which the next run removes
+        raise
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
+#: How ``--parallel`` starts its workers (tests fork, to keep their in-memory plugins and patches).
+PARALLEL_CONTEXT = "spawn"
 
 
 def _check_plugins(recipe: Recipe, todo: Sequence[Stage], adapters: dict[str, Any]) -> None:

@@ -30,13 +30,15 @@ _GUESS = {"prepare": 5.0, "fit": 60.0, "transform": 20.0, "train": 120.0, "evalu
 class Progress:
     """Prints one line per stage start/finish and throttled in-stage updates to ``stream``."""
 
-    def __init__(self, kinds: list[str], stream: TextIO | None = None, quiet: bool = False):
+    def __init__(self, kinds: list[str], stream: TextIO | None = None, quiet: bool = False, parallel: int = 1):
         self.kinds = list(kinds)  # kinds of the stages still to run, in order
         self.stream = stream or sys.stderr
         self.quiet = quiet
+        self.parallel = max(1, parallel)  # stages running at once (``--parallel``)
         self.durations: dict[str, list[float]] = {}
         self.total = len(kinds)
-        self.index = 0
+        self.index = 0  # stages finished
+        self.started = 0
         self._last = 0.0
         self._start = 0.0
         self._stage = ""
@@ -48,7 +50,7 @@ class Progress:
         return _GUESS.get(kind, 30.0)
 
     def remaining(self) -> float:
-        return sum(self._estimate(k) for k in self.kinds[self.index:])
+        return sum(self._estimate(k) for k in self.kinds[self.index:]) / self.parallel
 
     def _print(self, text: str) -> None:
         if not self.quiet:
@@ -56,7 +58,8 @@ class Progress:
 
     def start(self, stage_id: str, kind: str) -> None:
         self._stage, self._start, self._last = stage_id, time.perf_counter(), 0.0
-        self._print(f"[{self.index + 1}/{self.total}] {stage_id} ... (about {format_seconds(self.remaining())} left)")
+        self.started += 1
+        self._print(f"[{self.started}/{self.total}] {stage_id} ... (about {format_seconds(self.remaining())} left)")
 
     def task(self, name: str) -> None:
         """Start work that is not a stage (it has no number): ``update`` then reports under ``name``."""
@@ -71,10 +74,12 @@ class Progress:
         eta = elapsed / max(done, 1) * (total - done)
         self._print(f"    {self._stage}: {done}/{total} ({100 * done / max(total, 1):.0f}%, {format_seconds(eta)} left in this stage)")
 
-    def finish(self, kind: str, seconds: float, note: str = "") -> None:
+    def finish(self, kind: str, seconds: float, note: str = "", stage_id: str = "") -> None:
+        """``stage_id``: name the stage in the line, where stages run side by side."""
         self.durations.setdefault(kind, []).append(seconds)
         self.index += 1
-        self._print(f"    done in {format_seconds(seconds)}{(' - ' + note) if note else ''}")
+        self._print(f"    {stage_id + ' ' if stage_id else ''}done in {format_seconds(seconds)}{(' - ' + note) if note else ''}")
 
     def skip(self) -> None:
         self.index += 1
+        self.started += 1

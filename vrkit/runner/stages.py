@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -38,6 +39,7 @@ from vrkit.runner.data import (
     rig_calibration,
     save_prepared,
 )
+from vrkit.runner.parallel import NO_BAR_ENV
 
 __all__ = ["StageContext", "RUNNERS", "MODEL_FILE", "METRICS_FILE", "EXAMPLES_FILE", "load_model"]
 
@@ -462,6 +464,8 @@ def training_setup(ctx: StageContext) -> TrainingSetup:
 
 
 def _interactive() -> bool:
+    if os.environ.get(NO_BAR_ENV):  # a --parallel worker: its bar would cross the others'
+        return False
     try:
         return sys.stderr.isatty()
     except (AttributeError, ValueError):  # replaced or closed stderr
