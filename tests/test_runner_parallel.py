@@ -81,6 +81,15 @@ def test_a_stage_waiting_for_a_slow_one_lets_later_ready_stages_go_first():
     assert rec.order("start").index("y") < rec.order("start").index("after_slow")
 
 
+def test_a_ready_evaluation_goes_before_the_trainings_still_waiting():
+    stages = [stage("t1"), stage("t2"), stage("t3"), stage("t4"),
+              Stage(id="e1", kind="evaluate", deps=("t1",), key="e1"), Stage(id="e2", kind="evaluate", deps=("t2",), key="e2")]
+    rec = Recorder(slow=("t2",))
+    run_ready_stages(stages, {}, rec.submit, 2)
+    starts = rec.order("start")
+    assert starts.index("e1") < starts.index("t3")  # t1 done: its evaluation before the next training
+
+
 def test_finished_dependencies_from_before_count_and_unknown_ones_are_refused():
     rec, folders = Recorder(), {"old": Path("old")}
     run_ready_stages([stage("new", "old")], folders, rec.submit, 3)

@@ -4,8 +4,9 @@ Small BEV models use many CPU threads poorly: two one-thread trainings side by s
 1.25x sooner on two cores than one two-thread training after another, and more so on machines
 with more cores. So independent stages (the trainings of different experiments, the evaluations
 of different targets) may run at the same time. A stage starts only once every stage it depends on
-is finished, in plan order among those that are ready; each worker gets an equal share of the
-CPU threads unless ``OMP_NUM_THREADS`` says otherwise.
+is finished, in plan order among those that are ready, except that a ready evaluation goes first:
+it takes seconds, and then a run stopped half-way has the results of every model it trained. Each
+worker gets an equal share of the CPU threads unless ``OMP_NUM_THREADS`` says otherwise.
 
 Results do not depend on this: a stage's key, seed and inputs are the same however it is
 scheduled. (Float sums over a different number of threads may round differently, as they do on
@@ -60,7 +61,8 @@ def run_ready_stages(stages: Sequence[Stage], folders: dict[str, Path], submit: 
     failure: BaseException | None = None
     while pending or running:
         if failure is None:
-            for stage in [s for s in pending if all(d in folders for d in s.deps)]:
+            ready = [s for s in pending if all(d in folders for d in s.deps)]
+            for stage in sorted(ready, key=lambda s: s.kind != "evaluate"):  # stable: plan order otherwise
                 if len(running) >= parallel:
                     break
                 pending.remove(stage)
