@@ -14,7 +14,7 @@ import pytest
 
 from vrkit import runner as runner_mod
 from vrkit.cli.main import main
-from vrkit.errors import PluginFailure
+from vrkit.errors import PluginFailure, VrkitError
 from vrkit.recipes import Stage
 from vrkit.runner import execute, stage_folders
 from vrkit.runner import stages as stage_mod
@@ -248,3 +248,27 @@ def test_a_killed_run_takes_its_workers_with_it(tmp_path):
         time.sleep(0.05)
     os.kill(worker, signal.SIGKILL)
     pytest.fail("the worker outlived the run that started it")
+
+
+@pytest.mark.skipif(not FORK, reason="forked workers keep the test's patches (POSIX)")
+def test_a_worker_killed_in_its_stage_is_one_line_naming_what_was_running(tmp_path, monkeypatch):
+    import os
+    import signal
+
+    monkeypatch.setattr(runner_mod, "PARALLEL_CONTEXT", "fork")
+    real = stage_mod.RUNNERS["train"]
+
+    def train(ctx):
+        if ctx.stage.id == "train/oracle/pitch+4":
+            os.kill(os.getpid(), signal.SIGKILL)  # as the out-of-memory killer would
+        return real(ctx)
+
+    monkeypatch.setitem(stage_mod.RUNNERS, "train", train)
+    path = tmp_path / "r.yaml"
+    path.write_text(RECIPE)
+    recipe, plan = load(path)
+    with pytest.raises(VrkitError) as err:
+        execute(plan, recipe, tmp_path / "out", quiet=True, parallel=2)
+    line = str(err.value)
+    assert line.startswith("a --parallel worker process died") and "train/oracle/pitch+4" in line and "\n" not in line
+    assert stage_folders(plan, tmp_path / "out")["train/oracle/pitch+4"] is None

@@ -221,6 +221,8 @@ def _count(stage: Stage, computed: bool, seconds: float, progress: Progress, ran
 def _compute_in_parallel(stages: Sequence[Stage], recipe: Recipe, store: StageStore, out: Path, folders: dict[str, Path],
                          progress: Progress, parallel: int, quiet: bool, ran: list[str], reused: list[str]) -> None:
     """``--parallel``: compute ``stages`` in worker processes, each as soon as its inputs are finished."""
+    from concurrent.futures.process import BrokenProcessPool
+
     from vrkit.runner.parallel import compute_in_worker, run_ready_stages, start_workers, stop_workers
 
     started: dict[str, float] = {}
@@ -232,8 +234,13 @@ def _compute_in_parallel(stages: Sequence[Stage], recipe: Recipe, store: StageSt
     def end(stage: Stage, folder: Path, computed: bool) -> None:
         _count(stage, computed, time.perf_counter() - started[stage.id], progress, ran, reused, named=True)
 
+    computing: list[str] = []  # when the first stage failed: it and those running beside it
+
     def failed(stage: Stage, err: BaseException, running: Sequence[Stage]) -> None:
-        if running:  # the error line itself comes once they are done, which may take a while
+        if not computing:
+            computing.extend([stage.id] + [s.id for s in running])
+        # The error line itself comes once they are done, which may take a while.
+        if running and not isinstance(err, BrokenProcessPool):
             progress._print(f"vrkit: stage {stage.id} failed; waiting for the {len(running)} stage(s) running beside it "
                             f"to finish ({', '.join(s.id for s in running)}), then stopping")
 
@@ -245,6 +252,11 @@ def _compute_in_parallel(stages: Sequence[Stage], recipe: Recipe, store: StageSt
     except KeyboardInterrupt:
         stop_workers(pool)  # what they were writing is left in .tmp folders, which the next run removes
         raise
+    except BrokenProcessPool:  # a worker was killed (the out-of-memory killer, a signal): no traceback to show
+        # The pool then fails every running stage at once, so which one's worker died is unknown.
+        raise VrkitError(f"a --parallel worker process died (killed by a signal, or out of memory?) while computing "
+                         f"{', '.join(sorted(computing))}; the stages finished before are kept, and a rerun resumes "
+                         "after them") from None
     finally:
         pool.shutdown(wait=False, cancel_futures=True)
 
