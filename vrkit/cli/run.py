@@ -1,4 +1,4 @@
-"""``vrkit run RECIPE [--set k=v ...] [--plan] [--only PATTERN] [--out DIR]``.
+"""``vrkit run RECIPE [--set k=v ...] [--plan] [--only PATTERN] [--out DIR] [--jobs N] [--parallel N]``.
 
 The recipe is validated completely before anything runs (exit 2 and one line on a bad recipe).
 ``--plan`` prints the stages and exits 0. Without it the stages go to the executor,
