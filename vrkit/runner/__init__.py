@@ -31,6 +31,7 @@ from typing import Any, Callable, Sequence
 from vrkit.errors import ConfigError, PluginFailure, VrkitError
 from vrkit.recipes import Plan, Recipe, Stage
 from vrkit.recipes.plan import STAGE_KINDS
+from vrkit.runner.parallel import usable_cpus
 from vrkit.runner.progress import Progress, format_seconds
 from vrkit.runner.store import LOCKS, OutputError, StageStore, os_error
 from vrkit.runner.stages import RUNNERS, StageContext
@@ -325,11 +326,7 @@ def default_jobs() -> int:
             return max(1, int(text))
         except ValueError:
             raise ConfigError(f"{JOBS_ENV}={text!r}: expected a whole number of processes") from None
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cpus = os.cpu_count() or 1
-    return max(1, min(cpus, MAX_DEFAULT_JOBS))
+    return max(1, min(usable_cpus(), MAX_DEFAULT_JOBS))
 
 
 def _render_ahead(recipe: Recipe, todo: Sequence[Stage], adapters: dict[str, Any], progress: Progress, jobs: int) -> None:

@@ -85,14 +85,17 @@ def run_ready_stages(stages: Sequence[Stage], folders: dict[str, Path], submit: 
         raise failure
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the system has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def thread_share(parallel: int, cpus: int | None = None) -> int:
     """CPU threads for each of ``parallel`` workers: an equal share of this process's CPUs, at least one."""
-    if cpus is None:
-        try:
-            cpus = len(os.sched_getaffinity(0))
-        except AttributeError:  # not Linux
-            cpus = os.cpu_count() or 1
-    return max(1, cpus // max(1, parallel))
+    return max(1, (usable_cpus() if cpus is None else cpus) // max(1, parallel))
 
 
 def start_workers(parallel: int, context: str = "spawn"):
