@@ -30,24 +30,35 @@ def stage(id_: str, *deps: str) -> Stage:
 
 
 class Recorder:
-    """Runs fake stages on threads, recording when each starts and ends and how many overlap."""
+    """Runs fake stages on threads, recording when each starts and ends and how many overlap.
 
-    def __init__(self, slow: tuple[str, ...] = ("slow",), fail: str | None = None):
+    ``gates`` makes the order of events certain, whatever the machine's load: ``{"a": "b"}``
+    holds stage ``a`` running until stage ``b`` has ended."""
+
+    def __init__(self, gates: dict[str, str] | None = None, fail: str | None = None):
         self.pool = ThreadPoolExecutor(max_workers=8)
-        self.slow, self.fail = slow, fail
+        self.gates, self.fail = gates or {}, fail
+        self.ended: dict[str, threading.Event] = {}
         self.events: list[tuple[str, str]] = []
         self.lock = threading.Lock()
         self.running = self.most = 0
+
+    def _ended(self, sid: str) -> threading.Event:
+        with self.lock:
+            return self.ended.setdefault(sid, threading.Event())
 
     def _body(self, s: Stage, deps: dict) -> tuple[Path, bool]:
         with self.lock:
             self.events.append(("start", s.id))
             self.running += 1
             self.most = max(self.most, self.running)
-        time.sleep(0.15 if s.id in self.slow else 0.05)
+        if s.id in self.gates:
+            assert self._ended(self.gates[s.id]).wait(10), f"{self.gates[s.id]} never ended"
+        time.sleep(0.01)
         with self.lock:
             self.running -= 1
             self.events.append(("end", s.id))
+        self._ended(s.id).set()
         if s.id == self.fail:
             raise PluginFailure(f"stage {s.id}: broken")
         return Path(s.id), True
@@ -61,7 +72,7 @@ class Recorder:
 
 def test_no_stage_starts_before_its_inputs_finish_and_never_more_than_parallel_at_once():
     stages = [stage("a"), stage("b"), stage("c", "a"), stage("d", "a", "b"), stage("e"), stage("f", "d")]
-    rec, folders = Recorder(slow=("a", "d")), {}  # b finishes first, when c and d still wait for a
+    rec, folders = Recorder(gates={"a": "b"}), {}  # b ends first, while c and d still wait for a
     run_ready_stages(stages, folders, rec.submit, 2)
     assert set(folders) == {s.id for s in stages}
     position = {("end", i): n for n, (k, i) in enumerate(rec.events) if k == "end"}
@@ -75,7 +86,7 @@ def test_no_stage_starts_before_its_inputs_finish_and_never_more_than_parallel_a
 
 def test_a_stage_waiting_for_a_slow_one_lets_later_ready_stages_go_first():
     stages = [stage("slow"), stage("after_slow", "slow"), stage("x"), stage("y")]
-    rec = Recorder()
+    rec = Recorder(gates={"slow": "y"})
     run_ready_stages(stages, {}, rec.submit, 2)
     assert rec.order("start").index("x") < rec.order("start").index("after_slow")
     assert rec.order("start").index("y") < rec.order("start").index("after_slow")
@@ -84,7 +95,7 @@ def test_a_stage_waiting_for_a_slow_one_lets_later_ready_stages_go_first():
 def test_a_ready_evaluation_goes_before_the_trainings_still_waiting():
     stages = [stage("t1"), stage("t2"), stage("t3"), stage("t4"),
               Stage(id="e1", kind="evaluate", deps=("t1",), key="e1"), Stage(id="e2", kind="evaluate", deps=("t2",), key="e2")]
-    rec = Recorder(slow=("t2",))
+    rec = Recorder(gates={"t2": "e1"})  # t1 ends first; t2 runs on until e1 has had its chance
     run_ready_stages(stages, {}, rec.submit, 2)
     starts = rec.order("start")
     assert starts.index("e1") < starts.index("t3")  # t1 done: its evaluation before the next training
@@ -100,10 +111,14 @@ def test_finished_dependencies_from_before_count_and_unknown_ones_are_refused():
 
 def test_after_a_failure_nothing_new_starts_the_running_stages_finish_and_the_failure_is_raised():
     stages = [stage("bad"), stage("slow"), stage("needs_bad", "bad"), stage("later")]
-    rec, folders, heard = Recorder(fail="bad"), {}, []
+    rec, folders, heard = Recorder(gates={"slow": "heard"}, fail="bad"), {}, []  # slow runs on until the failure is heard
+
+    def failed(s, err, running):
+        heard.append((s.id, [r.id for r in running]))
+        rec._ended("heard").set()
+
     with pytest.raises(PluginFailure, match="stage bad: broken"):
-        run_ready_stages(stages, folders, rec.submit, 2,
-                         on_failure=lambda s, err, running: heard.append((s.id, [r.id for r in running])))
+        run_ready_stages(stages, folders, rec.submit, 2, on_failure=failed)
     assert heard == [("bad", ["slow"])]  # told at once, with what it still waits for
     assert rec.order("start") == ["bad", "slow"]  # neither needs_bad nor later started after the failure
     assert "slow" in folders and "bad" not in folders  # the stage running beside it was kept
