@@ -227,7 +227,9 @@ def test_parallel_below_one_is_refused_before_anything_runs(tmp_path, capsys, va
 
 def _sleep_and_tell(path: str) -> None:
     import os
+    import signal
 
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # as Lightning's trainer catches it during fit
     Path(path).write_text(str(os.getpid()))
     time.sleep(60)
 

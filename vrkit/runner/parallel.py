@@ -132,7 +132,9 @@ NO_BAR_ENV = "VRKIT_NO_PROGRESS_BAR"
 
 def _die_with_parent() -> None:
     """Ask Linux to end this worker when the run that started it dies (a killed run's stages
-    must not go on computing unseen); elsewhere the pool's own shutdown has to do."""
+    must not go on computing unseen); elsewhere the pool's own shutdown has to do. SIGKILL, not
+    SIGTERM: Lightning's trainer catches SIGTERM, and a worker that caught it lived on, orphaned.
+    What the worker was writing stays in a ``.tmp`` folder, which the next run removes."""
     if not sys.platform.startswith("linux"):
         return
     try:
@@ -140,7 +142,7 @@ def _die_with_parent() -> None:
         import signal
 
         PR_SET_PDEATHSIG = 1
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
     except (OSError, AttributeError):
         pass
 
