@@ -151,9 +151,7 @@ def _results(out: Path) -> dict:
 @pytest.mark.skipif(not FORK, reason="forked workers keep the test's in-memory plugins (POSIX)")
 def test_a_parallel_run_computes_every_stage_once_with_the_results_of_a_sequential_one(tmp_path, monkeypatch):
     monkeypatch.setattr(runner_mod, "PARALLEL_CONTEXT", "fork")
-    path = tmp_path / "r.yaml"
-    path.write_text(RECIPE)
-    recipe, plan = load(path)
+    recipe, plan = _recipe(tmp_path)
     one = execute(plan, recipe, tmp_path / "one", quiet=True)
     two = execute(plan, recipe, tmp_path / "two", quiet=True, parallel=3)
     assert sorted(two["ran"]) == sorted(one["ran"]) and two["reused"] == []
@@ -165,20 +163,33 @@ def test_a_parallel_run_computes_every_stage_once_with_the_results_of_a_sequenti
     assert again["ran"] == ["report"]  # stored as a sequential run stores: all reused
 
 
-@pytest.mark.skipif(not FORK, reason="forked workers keep the test's patches (POSIX)")
-def test_a_stage_failing_in_a_worker_is_one_line_keeps_what_finished_and_resumes(tmp_path, monkeypatch):
+def _misbehave_in_training(monkeypatch, stage_id: str, misbehave):
+    """Forked workers, whose training of ``stage_id`` calls ``misbehave()``; returns the real train runner."""
     monkeypatch.setattr(runner_mod, "PARALLEL_CONTEXT", "fork")
     real = stage_mod.RUNNERS["train"]
 
     def train(ctx):
-        if ctx.stage.id == "train/extrinsic_aug":
-            raise RuntimeError("the model blew up")
+        if ctx.stage.id == stage_id:
+            misbehave()
         return real(ctx)
 
     monkeypatch.setitem(stage_mod.RUNNERS, "train", train)
+    return real
+
+
+def _recipe(tmp_path):
     path = tmp_path / "r.yaml"
     path.write_text(RECIPE)
-    recipe, plan = load(path)
+    return load(path)
+
+
+@pytest.mark.skipif(not FORK, reason="forked workers keep the test's patches (POSIX)")
+def test_a_stage_failing_in_a_worker_is_one_line_keeps_what_finished_and_resumes(tmp_path, monkeypatch):
+    def blow_up():
+        raise RuntimeError("the model blew up")
+
+    real = _misbehave_in_training(monkeypatch, "train/extrinsic_aug", blow_up)
+    recipe, plan = _recipe(tmp_path)
     out = tmp_path / "out"
     with pytest.raises(PluginFailure) as err:
         execute(plan, recipe, out, quiet=True, parallel=2)
@@ -272,18 +283,9 @@ def test_a_worker_killed_in_its_stage_is_one_line_naming_what_was_running(tmp_pa
     import os
     import signal
 
-    monkeypatch.setattr(runner_mod, "PARALLEL_CONTEXT", "fork")
-    real = stage_mod.RUNNERS["train"]
-
-    def train(ctx):
-        if ctx.stage.id == "train/oracle/pitch+4":
-            os.kill(os.getpid(), signal.SIGKILL)  # as the out-of-memory killer would
-        return real(ctx)
-
-    monkeypatch.setitem(stage_mod.RUNNERS, "train", train)
-    path = tmp_path / "r.yaml"
-    path.write_text(RECIPE)
-    recipe, plan = load(path)
+    _misbehave_in_training(monkeypatch, "train/oracle/pitch+4",
+                           lambda: os.kill(os.getpid(), signal.SIGKILL))  # as the out-of-memory killer would
+    recipe, plan = _recipe(tmp_path)
     with pytest.raises(VrkitError) as err:
         execute(plan, recipe, tmp_path / "out", quiet=True, parallel=2)
     line = str(err.value)
