@@ -189,9 +189,7 @@ def execute(
     in_parallel = parallel > 1 and len(computing) > 1
     if in_parallel:
         _compute_in_parallel(computing, recipe, store, out, folders, progress, parallel, quiet, ran, reused)
-    for stage in todo:
-        if in_parallel and stage.kind != "report":
-            continue  # computed above
+    for stage in [s for s in todo if s.kind == "report"] if in_parallel else todo:  # the rest computed above
         progress.start(stage.id, stage.kind)
         start = time.perf_counter()
         if stage.kind == "report":

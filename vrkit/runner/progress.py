@@ -79,7 +79,3 @@ class Progress:
         self.durations.setdefault(kind, []).append(seconds)
         self.index += 1
         self._print(f"    {stage_id + ' ' if stage_id else ''}done in {format_seconds(seconds)}{(' - ' + note) if note else ''}")
-
-    def skip(self) -> None:
-        self.index += 1
-        self.started += 1
