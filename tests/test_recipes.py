@@ -521,3 +521,29 @@ def test_sizes_that_cannot_fit_in_memory_are_refused_with_the_estimate():
 
     with pytest.raises(ConfigError, match=r"--size: 100000x100000 is 10000 M pixels per image \(112 GiB as float RGB\)"):
         parse_size("100000x100000")
+
+
+def test_a_value_the_adapter_refuses_names_the_file_or_override_that_set_it(tmp_path):
+    from vrkit.runner.stages import build_adapter
+
+    base_text = (Path("recipes") / "base.yaml").read_text()
+    base = tmp_path / "base.yaml"
+    base.write_text(base_text)
+    top = tmp_path / "top.yaml"
+    top.write_text("include: base.yaml\nname: t\nrigs: {sweeps: [{pitch: [1]}]}\nexperiments: [{kind: source}]\n")
+    with pytest.raises(ConfigError) as info:
+        build_adapter(load_recipe(top, ["data.options.frames_per_scene=0"]), "train")
+    assert str(info.value) == "--set: data.options.frames_per_scene: expected at least 1 frame per scene, got 0"
+    with pytest.raises(ConfigError) as info:  # base.yaml set data.options.towns; the override changed one key of it
+        build_adapter(load_recipe(top, ["data.options.towns.train=0"]), "train")
+    assert str(info.value) == "--set: data.options.towns.train: expected at least 1 town, got 0"
+    base.write_text(base_text.replace("frames_per_scene: 8", "frames_per_scene: -1"))
+    with pytest.raises(ConfigError) as info:  # the included file, not the recipe that includes it
+        build_adapter(load_recipe(top), "train")
+    assert str(info.value) == f"{base}: data.options.frames_per_scene: expected at least 1 frame per scene, got -1"
+    base.write_text(base_text)
+    top.write_text(top.read_text() + "data: {options: {towns: {val: 2}}}\n")
+    with pytest.raises(ConfigError) as info:
+        build_adapter(load_recipe(top), "train")
+    assert str(info.value) == (f"{top}: data.options.towns: unknown town group 'val'; "
+                               "expected 'train' or 'test' (val uses the training towns)")

@@ -483,11 +483,18 @@ def test_an_option_value_a_plugin_refuses_fails_the_run_before_any_stage(recipe_
     out = tmp_path / "out"
     with pytest.raises(ConfigError) as info:
         run(recipe_file, out, ["model.options.channels=-2"])
-    assert str(info.value).startswith("model.options: bev_models plugin 'boring' refused its options {'channels': -2}: RuntimeError: ")
+    assert str(info.value).startswith("--set: model.options: bev_models plugin 'boring' refused its options {'channels': -2}: "
+                                      "RuntimeError: ")
     with pytest.raises(ConfigError) as info:
         run(recipe_file, out, ["synthesizers.boring={name: picky, options: {strength: -1}}"])
-    assert str(info.value) == ("synthesizers.boring.options: synthesizers plugin 'picky' refused its options {'strength': -1}: "
-                               "ValueError: strength must be positive, got -1")
+    assert str(info.value) == ("--set: synthesizers.boring.options: synthesizers plugin 'picky' refused its options "
+                               "{'strength': -1}: ValueError: strength must be positive, got -1")
+    # options from the recipe file and from --set: the plugin does not say which it refused, so both are named
+    recipe_file.write_text(RECIPE.replace("options: {channels: 4}", "options: {channels: -2}"))
+    with pytest.raises(ConfigError) as info:
+        run(recipe_file, out, ["model.options.depths=[2.0, 4.0]"])
+    assert str(info.value).startswith(f"{recipe_file}, --set: model.options: bev_models plugin 'boring' refused its options ")
+    recipe_file.write_text(RECIPE)
     assert not out.exists()
     # a value the plugin accepts runs as before
     summary, _ = run(recipe_file, out, ["experiments=[{kind: nvs, synthesizer: boring, fractions: [0.5]}]",
@@ -506,7 +513,7 @@ def test_a_data_set_that_cannot_be_opened_fails_the_run_before_anything_is_writt
     out = tmp_path / "out"
     with pytest.raises(ConfigError) as info:
         execute(build_plan(recipe), recipe, out, quiet=True)
-    assert str(info.value) == ("data.options: datasets plugin 'unreadable' refused its options {'num_frames': 6}: "
+    assert str(info.value) == (f"{recipe_file}: data.options: datasets plugin 'unreadable' refused its options {{'num_frames': 6}}: "
                                "FileNotFoundError: [Errno 2] No such file or directory: '/data/tables.json'")
     assert not out.exists()
     # a split the data set lacks is found before any stage too

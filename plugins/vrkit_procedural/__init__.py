@@ -97,6 +97,12 @@ class ProceduralWorld(DatasetAdapter):
             if not isinstance(n, int) or n < 0:
                 raise ConfigError(f"expected a non-negative number of scenes, got {n!r}", key=f"scenes.{split}")
         self.towns = {"train": 1, "test": 1, **dict(towns or {})}
+        for group, n in self.towns.items():  # val drives through the training towns: it has none of its own
+            if group not in ("train", "test"):
+                raise ConfigError(f"unknown town group {group!r}; expected 'train' or 'test' (val uses the training towns)",
+                                  key="towns")
+            if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+                raise ConfigError(f"expected at least 1 town, got {n!r}", key=f"towns.{group}")
         if frames_per_scene < 1:
             raise ConfigError(f"expected at least 1 frame per scene, got {frames_per_scene}", key="frames_per_scene")
         if fps <= 0:
@@ -145,7 +151,7 @@ class ProceduralWorld(DatasetAdapter):
         """The scenes of ``split``: their town and traffic seeds."""
         self.check_split(split)
         group = "test" if split == "test" else "train"
-        n_towns = max(1, int(self.towns.get(group, 1)))
+        n_towns = self.towns[group]
         base = self.seed * 1000 + (500 if group == "test" else 0)
         offset = {"train": 0, "val": 100, "test": 200}[split]
         return [

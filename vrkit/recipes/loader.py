@@ -70,7 +70,7 @@ def load_recipe(path: str | Path, overrides: Sequence[str] = (), *, registry: An
     ctx = Context(file=str(path), origin=_origin_lookup(origin))
     cfg = RECIPE.check(raw, ctx, ())
     _apply_training_preset(raw, cfg, registry)
-    return _build(cfg, path, ctx, registry)
+    return _build(cfg, path, ctx, registry, origin)
 
 
 def _apply_training_preset(raw: dict, cfg: dict, registry: Any) -> None:
@@ -338,7 +338,7 @@ def _wrap(err: VrkitError, ctx: Context, path: tuple) -> ConfigError:
     return ConfigError(str(err), file=ctx.file_of(path), key=key)
 
 
-def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
+def _build(cfg: dict, path: Path, ctx: Context, registry: Any, origin: dict[tuple, str]) -> Recipe:
     cfg["name"] = cfg["name"] or re.sub(r"[^A-Za-z0-9_.+\-@]", "_", path.stem)
     if cfg["outputs"]["dir"] is None:
         cfg["outputs"]["dir"] = str(Path("runs") / cfg["name"])
@@ -406,6 +406,7 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any) -> Recipe:
         weight_files=weight_files,
         path=path,
         config=cfg,
+        origins=dict(origin),
     )
 
 

@@ -7,6 +7,7 @@ configuration (recipe units, defaults filled in) stays available as :meth:`Recip
 from __future__ import annotations
 
 import copy
+import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -231,6 +232,9 @@ class Recipe:
     seeds: tuple[int, ...] = ()
     #: ``trainer`` for view-synthesizer fits (they keep float32 under ``precision: auto``); default ``trainer``.
     fit_trainer: dict[str, Any] | None = None
+    #: Which file (or ``--set``) set each key path, so that errors raised after loading (a plugin
+    #: refusing its options) name where the value came from, not always the top recipe file.
+    origins: dict[tuple, str] = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if not self.seeds:
@@ -240,6 +244,16 @@ class Recipe:
 
     def to_dict(self) -> dict[str, Any]:
         return copy.deepcopy(self.config)
+
+    def file_of(self, key: str) -> str | None:
+        """The file (or ``--set``) that set the dotted recipe ``key`` (``"data.options.towns"``):
+        the longest prefix of it that one file set, else the recipe's own file."""
+        parts = tuple(p for p in re.split(r"\.|\[(-?\d+)\]", key) if p)
+        path = tuple(int(p) if p.lstrip("-").isdigit() else p for p in parts)
+        for n in range(len(path), 0, -1):
+            if path[:n] in self.origins:
+                return self.origins[path[:n]]
+        return str(self.path) if self.path else None
 
     def section_hash(self, name: str) -> str:
         """:func:`vrkit.cache.stable_hash` of one resolved section (``"train"``, ``"rigs"``, ...)."""

@@ -278,7 +278,7 @@ def _check_plugins(recipe: Recipe, todo: Sequence[Stage], adapters: dict[str, An
         if stage.kind in ("prepare", "fit"):
             domain = stage.info.get("domain", "train")
             ctx = StageContext(recipe, stage, {}, Path(), adapters=adapters)  # builds each adapter once, into adapters
-            adapter = _refusal_in_one_line(recipe.data.adapter_for(domain), adapter_options_key(recipe, domain),
+            adapter = _refusal_in_one_line(recipe, recipe.data.adapter_for(domain), adapter_options_key(recipe, domain),
                                            lambda: ctx.adapter(domain))
             if stage.kind == "prepare":
                 check_prepare_split(recipe, stage, adapter)
@@ -293,18 +293,20 @@ def _check_plugins(recipe: Recipe, todo: Sequence[Stage], adapters: dict[str, An
 
     with torch.random.fork_rng(devices=[]):  # building draws initial weights: leave the stages' streams alone
         for ref, where, extra in refs:
-            _refusal_in_one_line(ref, where, functools.partial(ref.create, **extra))
+            _refusal_in_one_line(recipe, ref, where, functools.partial(ref.create, **extra))
 
 
-def _refusal_in_one_line(ref: Any, where: str, build: Callable[[], Any]) -> Any:
-    """``build()``; whatever a plugin raises that is not a vrkit error becomes one line naming ``where``."""
+def _refusal_in_one_line(recipe: Recipe, ref: Any, where: str, build: Callable[[], Any]) -> Any:
+    """``build()``; whatever a plugin raises that is not a vrkit error becomes one line naming ``where``
+    and the files (or ``--set``) its options came from: the plugin does not say which option it refused."""
     try:
         return build()
     except VrkitError:
         raise
     except Exception as err:  # noqa: BLE001 - whatever the plugin raised, said in one line
+        files = dict.fromkeys(recipe.file_of(f"{where}.{name}") for name in ref.options) or {recipe.file_of(where): None}
         raise ConfigError(f"{ref.kind} plugin {ref.name!r} refused its options {ref.options}: "
-                          f"{type(err).__name__}: {err}", key=where) from err
+                          f"{type(err).__name__}: {err}", file=", ".join(f for f in files if f) or None, key=where) from err
 
 
 JOBS_ENV = "VRKIT_JOBS"

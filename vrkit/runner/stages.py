@@ -102,8 +102,8 @@ def build_adapter(recipe: Recipe, domain: str = "train"):
         return recipe.data.adapter_for(domain).create()
     except ConfigError as err:  # name the recipe key, not just the constructor argument
         if err.key and not err.file:
-            raise ConfigError(err.message, file=str(recipe.path) if recipe.path else None,
-                              key=f"{adapter_options_key(recipe, domain)}.{err.key}") from None
+            key = f"{adapter_options_key(recipe, domain)}.{err.key}"
+            raise ConfigError(err.message, file=recipe.file_of(key), key=key) from None
         raise
 
 
