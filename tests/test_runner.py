@@ -558,3 +558,32 @@ def test_lightning_bar_only_on_a_terminal(monkeypatch):
     assert stages._interactive() is False  # a log file gets no per-step redraws
     monkeypatch.setattr(sys, "stderr", Terminal())
     assert stages._interactive() is True
+
+
+def test_time_left_starts_from_the_seconds_earlier_runs_recorded(recipe_file, tmp_path):
+    import io
+
+    out = tmp_path / "out"
+    _, plan = run(recipe_file, out, ["experiments=[{kind: source}]"])
+    done = stage_folders(plan, out)["train/source"] / DONE
+    record = json.loads(done.read_text())
+    done.write_text(json.dumps({**record, "seconds": 3600.0}))  # as if training took an hour
+    recipe, plan = load(recipe_file, ["experiments=[{kind: source}, {kind: extrinsic_aug}]"])
+    stream = io.StringIO()
+    execute(plan, recipe, out, stream=stream)
+    first = next(line for line in stream.getvalue().splitlines() if line.startswith("[1/"))
+    # one more training (an hour, as recorded), seconds of evaluations and the report's guessed 5 s
+    assert first.startswith("[1/") and "train/extrinsic_aug ... (about 1h00m left)" in first, first
+
+
+def test_progress_estimates_prefer_this_runs_durations_and_share_them_over_the_workers():
+    from vrkit.runner.progress import Progress
+
+    progress = Progress(["train", "train", "evaluate"], quiet=True, parallel=2)
+    assert progress.remaining() == (120.0 + 120.0 + 2.0) / 2  # nothing known: the first guesses
+    progress.recorded("train", 600.0)
+    progress.recorded("train", 400.0)
+    progress.recorded("evaluate", 4.0)
+    assert progress.remaining() == (500.0 + 500.0 + 4.0) / 2
+    progress.finish("train", 300.0)  # this run's own measurement replaces the records
+    assert progress.remaining() == (300.0 + 4.0) / 2

@@ -180,6 +180,8 @@ def execute(
     _check_writable(stages)
     _check_writable(out)
     progress = Progress([s.kind for s in todo], stream=stream, quiet=quiet, parallel=parallel)
+    for stage_id in reused:
+        _recorded_seconds(progress, store, folders[stage_id])
     if reused and not quiet:
         progress._print(f"{len(reused)} of {len(plan)} stages already done in {stages}; {len(todo)} to run")
     ran: list[str] = []
@@ -262,6 +264,15 @@ def _compute_in_parallel(stages: Sequence[Stage], recipe: Recipe, store: StageSt
 
 #: How ``--parallel`` starts its workers (tests fork, to keep their in-memory plugins and patches).
 PARALLEL_CONTEXT = "spawn"
+
+
+def _recorded_seconds(progress: Progress, store: StageStore, folder: Path) -> None:
+    """Tell ``progress`` how long the finished stage in ``folder`` took; a record without it says nothing."""
+    try:
+        record = store.done(folder)
+        progress.recorded(str(record["kind"]), float(record["seconds"]))
+    except (OSError, ValueError, KeyError, TypeError):  # an estimate only: never fail a run over it
+        pass
 
 
 def _check_plugins(recipe: Recipe, todo: Sequence[Stage], adapters: dict[str, Any]) -> None:

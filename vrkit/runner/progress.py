@@ -35,7 +35,8 @@ class Progress:
         self.stream = stream or sys.stderr
         self.quiet = quiet
         self.parallel = max(1, parallel)  # stages running at once (``--parallel``)
-        self.durations: dict[str, list[float]] = {}
+        self.durations: dict[str, list[float]] = {}  # measured in this run
+        self.earlier: dict[str, list[float]] = {}  # recorded by earlier runs (``done.json``)
         self.total = len(kinds)
         self.index = 0  # stages finished
         self.started = 0
@@ -43,8 +44,13 @@ class Progress:
         self._start = 0.0
         self._stage = ""
 
+    def recorded(self, kind: str, seconds: float) -> None:
+        """A stage of ``kind`` that an earlier run finished in ``seconds``: a better first guess than
+        :data:`_GUESS` (a CVT training takes minutes, not two), until this run measures its own."""
+        self.earlier.setdefault(kind, []).append(float(seconds))
+
     def _estimate(self, kind: str) -> float:
-        seen = self.durations.get(kind)
+        seen = self.durations.get(kind) or self.earlier.get(kind)
         if seen:
             return sum(seen) / len(seen)
         return _GUESS.get(kind, 30.0)
