@@ -576,7 +576,7 @@ def test_time_left_starts_from_the_seconds_earlier_runs_recorded(recipe_file, tm
     assert first.startswith("[1/") and "train/extrinsic_aug ... (about 1h00m left)" in first, first
 
 
-def test_progress_estimates_prefer_this_runs_durations_and_share_them_over_the_workers():
+def test_progress_counts_what_is_left_by_kind_prefers_this_runs_durations_and_shares_them_over_the_workers():
     from vrkit.runner.progress import Progress
 
     progress = Progress(["train", "train", "evaluate"], quiet=True, parallel=2)
@@ -585,5 +585,7 @@ def test_progress_estimates_prefer_this_runs_durations_and_share_them_over_the_w
     progress.recorded("train", 400.0)
     progress.recorded("evaluate", 4.0)
     assert progress.remaining() == (500.0 + 500.0 + 4.0) / 2
+    progress.finish("evaluate", 3.0)  # out of plan order, as under --parallel: two trainings remain
+    assert progress.remaining() == (500.0 + 500.0) / 2
     progress.finish("train", 300.0)  # this run's own measurement replaces the records
-    assert progress.remaining() == (300.0 + 4.0) / 2
+    assert progress.remaining() == 300.0 / 2

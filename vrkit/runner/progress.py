@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections import Counter
 from typing import TextIO
 
 __all__ = ["Progress", "format_seconds"]
@@ -31,7 +32,9 @@ class Progress:
     """Prints one line per stage start/finish and throttled in-stage updates to ``stream``."""
 
     def __init__(self, kinds: list[str], stream: TextIO | None = None, quiet: bool = False, parallel: int = 1):
-        self.kinds = list(kinds)  # kinds of the stages still to run, in order
+        # Kinds of the stages not finished yet, counted: under ``--parallel`` stages finish out of
+        # plan order (evaluations first), so "the first i are done" would drop the wrong ones.
+        self.pending = Counter(kinds)
         self.stream = stream or sys.stderr
         self.quiet = quiet
         self.parallel = max(1, parallel)  # stages running at once (``--parallel``)
@@ -56,7 +59,7 @@ class Progress:
         return _GUESS.get(kind, 30.0)
 
     def remaining(self) -> float:
-        return sum(self._estimate(k) for k in self.kinds[self.index:]) / self.parallel
+        return sum(n * self._estimate(k) for k, n in self.pending.items()) / self.parallel
 
     def _print(self, text: str) -> None:
         if not self.quiet:
@@ -84,4 +87,5 @@ class Progress:
         """``stage_id``: name the stage in the line, where stages run side by side."""
         self.durations.setdefault(kind, []).append(seconds)
         self.index += 1
+        self.pending[kind] = max(0, self.pending[kind] - 1)
         self._print(f"    {stage_id + ' ' if stage_id else ''}done in {format_seconds(seconds)}{(' - ' + note) if note else ''}")
