@@ -33,15 +33,13 @@ from vrkit.data.bev import BEVGrid
 from vrkit.errors import ConfigError, PluginError, VrkitError
 from vrkit.nn.precision import resolve_precision
 from vrkit.recipes.recipe import SOURCE, Checkpoint, DataSpec, EvalDataSpec, Experiment, OutputsSpec, PluginRef, Recipe, TrainSpec
-from vrkit.recipes.schema import RECIPE, ROTATION_DELTAS, TRAIN, Context, closest, format_path
+from vrkit.recipes.schema import RECIPE, ROTATION_DELTAS, TRAIN, Context, closest, format_path, key_path, origin_of
 
 __all__ = ["load_recipe", "read_recipe", "parse_override", "apply_override", "deep_merge", "OVERRIDE_FILE"]
 
 #: What errors name as the "file" of a value set on the command line.
 OVERRIDE_FILE = "--set"
 
-_SEGMENT = re.compile(r"([A-Za-z_][A-Za-z0-9_\-]*)((?:\[-?\d+\])*)$")
-_INDEX = re.compile(r"\[(-?\d+)\]")
 
 
 def load_recipe(path: str | Path, overrides: Sequence[str] = (), *, registry: Any = None) -> Recipe:
@@ -67,7 +65,7 @@ def load_recipe(path: str | Path, overrides: Sequence[str] = (), *, registry: An
         registry = default_registry()
     path = Path(path)
     raw, origin = read_recipe(path, overrides)
-    ctx = Context(file=str(path), origin=_origin_lookup(origin))
+    ctx = Context(file=str(path), origin=functools.partial(origin_of, origin))
     cfg = RECIPE.check(raw, ctx, ())
     _apply_training_preset(raw, cfg, registry)
     return _build(cfg, path, ctx, registry, origin)
@@ -205,16 +203,6 @@ def _record_origin(data: Any, path: tuple, file: str, origin: dict) -> None:
             _record_origin(v, (*path, k), file, origin)
 
 
-def _origin_lookup(origin: Mapping[tuple, str]):
-    def lookup(path: tuple) -> str | None:
-        for n in range(len(path), -1, -1):
-            if path[:n] in origin:
-                return origin[path[:n]]
-        return None
-
-    return lookup
-
-
 def deep_merge(base: Any, override: Any) -> Any:
     """``override`` on top of ``base``: mappings merge key by key, everything else replaces.
 
@@ -260,18 +248,6 @@ def parse_override(text: str) -> tuple[tuple, Any]:
         problem = getattr(err, "problem", None) or "not valid YAML"
         raise ConfigError(f"cannot parse the value {value_text!r}: {problem}", file=OVERRIDE_FILE, key=key) from err
     return path, value
-
-
-def key_path(key: str) -> tuple | None:
-    """``"experiments[2].fractions"`` -> ``("experiments", 2, "fractions")``; None if malformed."""
-    path: list[str | int] = []
-    for segment in key.split("."):
-        m = _SEGMENT.match(segment)
-        if not m:
-            return None
-        path.append(m.group(1))
-        path.extend(int(i) for i in _INDEX.findall(m.group(2)))
-    return tuple(path)
 
 
 def apply_override(data: dict, path: tuple, value: Any) -> tuple:

@@ -7,7 +7,6 @@ configuration (recipe units, defaults filled in) stays available as :meth:`Recip
 from __future__ import annotations
 
 import copy
-import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -18,6 +17,7 @@ if TYPE_CHECKING:  # vrkit.rig imports torch; the annotations need no import at 
 from vrkit.cache import stable_hash
 from vrkit.data.bev import BEVGrid
 from vrkit.errors import ConfigError
+from vrkit.recipes.schema import key_path, origin_of
 
 __all__ = ["PluginRef", "DataSpec", "EvalDataSpec", "Checkpoint", "Experiment", "TrainSpec", "OutputsSpec", "Recipe", "SOURCE"]
 
@@ -248,12 +248,8 @@ class Recipe:
     def file_of(self, key: str) -> str | None:
         """The file (or ``--set``) that set the dotted recipe ``key`` (``"data.options.towns"``):
         the longest prefix of it that one file set, else the recipe's own file."""
-        parts = tuple(p for p in re.split(r"\.|\[(-?\d+)\]", key) if p)
-        path = tuple(int(p) if p.lstrip("-").isdigit() else p for p in parts)
-        for n in range(len(path), 0, -1):
-            if path[:n] in self.origins:
-                return self.origins[path[:n]]
-        return str(self.path) if self.path else None
+        found = origin_of(self.origins, key_path(key) or tuple(key.split(".")))
+        return found or (str(self.path) if self.path else None)
 
     def section_hash(self, name: str) -> str:
         """:func:`vrkit.cache.stable_hash` of one resolved section (``"train"``, ``"rigs"``, ...)."""

@@ -77,6 +77,31 @@ def format_path(path: Sequence[str | int]) -> str:
     return out
 
 
+_SEGMENT = re.compile(r"([A-Za-z_][A-Za-z0-9_\-]*)((?:\[-?\d+\])*)$")
+_INDEX = re.compile(r"\[(-?\d+)\]")
+
+
+def key_path(key: str) -> tuple | None:
+    """``"experiments[2].fractions"`` -> ``("experiments", 2, "fractions")``; None if malformed."""
+    path: list[str | int] = []
+    for segment in key.split("."):
+        m = _SEGMENT.match(segment)
+        if not m:
+            return None
+        path.append(m.group(1))
+        path.extend(int(i) for i in _INDEX.findall(m.group(2)))
+    return tuple(path)
+
+
+def origin_of(origins: Mapping[tuple, str], path: Sequence[str | int]) -> str | None:
+    """The file (or ``--set``) that set ``path``: the longest prefix of it found in ``origins``."""
+    path = tuple(path)
+    for n in range(len(path), -1, -1):
+        if path[:n] in origins:
+            return origins[path[:n]]
+    return None
+
+
 def closest(word: str, candidates: Sequence[str]) -> str | None:
     """The candidate most like ``word`` (difflib), or ``None`` when nothing is close."""
     match = difflib.get_close_matches(str(word), [str(c) for c in candidates], n=1, cutoff=0.5)

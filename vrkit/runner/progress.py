@@ -41,7 +41,6 @@ class Progress:
         self.durations: dict[str, list[float]] = {}  # measured in this run
         self.earlier: dict[str, list[float]] = {}  # recorded by earlier runs (``done.json``)
         self.total = len(kinds)
-        self.index = 0  # stages finished
         self.started = 0
         self._last = 0.0
         self._start = 0.0
@@ -86,6 +85,5 @@ class Progress:
     def finish(self, kind: str, seconds: float, note: str = "", stage_id: str = "") -> None:
         """``stage_id``: name the stage in the line, where stages run side by side."""
         self.durations.setdefault(kind, []).append(seconds)
-        self.index += 1
         self.pending[kind] = max(0, self.pending[kind] - 1)
         self._print(f"    {stage_id + ' ' if stage_id else ''}done in {format_seconds(seconds)}{(' - ' + note) if note else ''}")
