@@ -125,17 +125,23 @@ def test_after_a_failure_nothing_new_starts_the_running_stages_finish_and_the_fa
 
 
 @pytest.mark.skipif(not FORK, reason="a forked pool starts in milliseconds (POSIX)")
-def test_an_interrupted_run_ends_its_workers_at_once():
+def test_an_interrupted_run_ends_its_workers_at_once(tmp_path):
+    from concurrent.futures.process import BrokenProcessPool
+
     from vrkit.runner.parallel import start_workers, stop_workers
 
     pool = start_workers(1, "fork")
-    pool.submit(time.sleep, 60)
-    while not pool._processes:
+    told = tmp_path / "pid"
+    stage = pool.submit(_sleep_and_tell, str(told))  # a worker that ignores SIGTERM, as one in a Lightning fit
+    for _ in range(1000):
+        if told.exists():
+            break
         time.sleep(0.01)
-    (worker,) = pool._processes.values()
     stop_workers(pool)
-    worker.join(10)
-    assert worker.exitcode is not None  # ended, not left to sleep out its minute
+    # The pool reaps its dead worker itself (so the process's own exit code may never be seen
+    # here) and fails what it was running; a worker left to sleep out its minute times out instead.
+    with pytest.raises(BrokenProcessPool):
+        stage.result(timeout=10)
     pool.shutdown(wait=False, cancel_futures=True)
 
 

@@ -109,10 +109,11 @@ def start_workers(parallel: int, context: str = "spawn"):
 
 
 def stop_workers(pool) -> None:
-    """End ``pool``'s workers now, in the middle of their stages (an interrupted run)."""
+    """End ``pool``'s workers now, in the middle of their stages (an interrupted run). SIGKILL, as
+    :func:`_die_with_parent`: a worker inside a Lightning fit catches SIGTERM and would go on."""
     processes = getattr(pool, "_processes", None) or {}  # the pool keeps no public handle on them
     for process in list(processes.values()):
-        process.terminate()
+        process.kill()
 
 
 def _init_worker(threads: int | None) -> None:
