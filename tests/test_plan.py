@@ -265,6 +265,26 @@ def test_select_patterns_and_dependencies(recipe_file):
         plan.select("trian/*")
 
 
+def test_without_drops_what_only_the_dropped_stages_needed(recipe_file):
+    plan = plan_of(recipe_file)
+    oracle = plan.without(["evaluate/oracle/pitch-4"])
+    # its model and the target's training set served nothing else; the report stays
+    assert set(plan.ids) - set(oracle.ids) == {"evaluate/oracle/pitch-4", "train/oracle/pitch-4", "prepare/pitch-4/train"}
+    assert "report" in oracle
+    # the multi-rig model: its three evaluations take the model, its transform and the fit with them;
+    # the source training set and the targets' test sets serve other stages and stay
+    multi = [s.id for s in plan if s.id.startswith("evaluate/nvs_learned_multi/")]
+    assert set(plan.ids) - set(plan.without(multi).ids) == {
+        *multi, "train/nvs_learned_multi/0.5", "transform/learned/multi/0.5", "fit/learned"}
+    # one of the source model's evaluations is not enough to drop the model
+    assert set(plan.ids) - set(plan.without(["evaluate/source/pitch-4"]).ids) == {"evaluate/source/pitch-4"}
+    # every evaluation: nothing is left to compute but the report
+    assert plan.without([s.id for s in plan.of_kind("evaluate")]).ids == ("report",)
+    # a stage chosen for itself (nothing in the plan depends on it) stays
+    assert plan.select("train/oracle/*").without(["evaluate/oracle/pitch-4"]).ids == plan.select("train/oracle/*").ids
+    assert [s.id for s in oracle] == [i for i in plan.ids if i in set(oracle.ids)]  # order kept
+
+
 def test_format_is_a_table_with_a_summary(recipe_file):
     plan = plan_of(recipe_file)
     text = plan.format()

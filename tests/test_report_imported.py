@@ -168,3 +168,39 @@ def test_a_results_file_without_per_seed_rows_and_a_foreign_folder_are_refused(t
     assert main(["report", str(recipe_file), "--out", str(tmp_path / "mine"), *sets]) == 2
     assert "holds files vrkit did not write ('notes.txt')" in capsys.readouterr().err
     assert sorted(p.name for p in (tmp_path / "mine").iterdir()) == ["notes.txt"]
+
+
+def _stage_keys(store: Path) -> set[str]:
+    """Keys of the finished stages in ``store`` (folders ``<kind>/<slug>-<key>``)."""
+    return {p.name.rsplit("-", 1)[1] for p in store.glob("*/*") if (p / "done.json").is_file()}
+
+
+def test_vrkit_run_results_computes_only_what_the_file_lacks(two_machines, tmp_path, monkeypatch, capsys):
+    """A run folder lost with a session: what its results.json holds is not computed again."""
+    import vrkit.registry
+    from vrkit.cli.main import main
+
+    recipe_file, seed0, _ = two_machines
+    monkeypatch.setattr(vrkit.registry, "default_registry", make_registry)
+    recipe, plan = load(recipe_file, [*SMALL, "seeds=[0]"])
+    oracle = plan["evaluate/oracle/pitch+4"]
+    lacking = _edited(seed0, tmp_path, lambda rows: rows.remove(next(r for r in rows if r["key"] == oracle.key)))
+    sets = [a for o in [*SMALL, "seeds=[0]"] for a in ("--set", o)]
+    capsys.readouterr()
+    out = tmp_path / "again"
+    assert main(["run", str(recipe_file), "--out", str(out), *sets, "--results", str(lacking)]) == 0
+    # the oracle's evaluation and what it needs, nothing else
+    chain = plan.select(oracle.id, with_deps=True)
+    assert _stage_keys(out / "stages") == {s.key for s in chain}
+    n = len(plan.of_kind("evaluate"))
+    assert f"vrkit run: {n - 1} evaluation(s) taken from {lacking}; {len(plan) - len(chain) - 1} stage(s) not run for them" \
+        in capsys.readouterr().err
+    # the same IoU as the first run's, and the report has every evaluation of the plan
+    assert _seed_rows(out) == _seed_rows(seed0)
+    assert not json.loads((out / "results.json").read_text())["missing"]
+    # --plan shows the smaller plan; a file of another recipe is refused in one line, nothing written
+    assert main(["run", str(recipe_file), *sets, "--plan", "--results", str(seed0 / "results.json")]) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == "plan for r: 1 stage: 0 prepare, 0 fit, 0 transform, 0 train, 0 evaluate, 1 report"
+    assert main(["run", str(recipe_file), "--out", str(tmp_path / "new"), *sets, "--set", "train.lr=0.002",
+                 "--results", str(seed0 / "results.json")]) == 2
+    assert "none of its" in capsys.readouterr().err and not (tmp_path / "new").exists()

@@ -1,7 +1,9 @@
-"""``vrkit run RECIPE [--set k=v ...] [--plan] [--only PATTERN] [--out DIR] [--jobs N] [--parallel N]``.
+"""``vrkit run RECIPE [--set k=v ...] [--plan] [--only PATTERN] [--results FILE] [--out DIR] [--jobs N] [--parallel N]``.
 
 The recipe is validated completely before anything runs (exit 2 and one line on a bad recipe).
-``--plan`` prints the stages and exits 0. Without it the stages go to the executor,
+``--plan`` prints the stages and exits 0. ``--results`` takes the evaluations a ``results.json``
+of another run already holds (matched by stage key, as ``vrkit report --results``): they are not
+computed again, nor is anything only they needed, and the report joins them to this run's. Without it the stages go to the executor,
 ``vrkit.runner.execute(plan, recipe, out_dir)``; until that module exists the plan is printed and
 the command says so and exits 2 rather than pretending to have run anything.
 """
@@ -44,6 +46,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="only stages whose id matches this shell pattern (repeatable), e.g. 'train/*' or 'evaluate/source/*'",
     )
     parser.add_argument("--with-deps", action="store_true", help="with --only: also the stages they depend on")
+    parser.add_argument("--results", action="append", default=[], type=Path, metavar="FILE",
+                        help="results.json of a run made elsewhere: its evaluations of this recipe are not run again, "
+                        "and the report includes them (repeatable)")
     parser.add_argument("--out", metavar="DIR", help="output folder (overrides outputs.dir)")
     parser.add_argument("--json", action="store_true", help="with --plan: print the plan as one JSON object")
     parser.add_argument("--schema", action="store_true", help="print the recipe reference (every field) and exit")
@@ -75,6 +80,8 @@ def run(args: argparse.Namespace) -> int:
     plan = build_plan(recipe)
     if args.only:
         plan = plan.select(args.only, with_deps=args.with_deps)
+    if args.results:
+        plan = _without_imported(plan, recipe, args.results)
     if args.plan:
         print(json.dumps(plan.to_dict(), indent=2) if args.json else plan.format())
         return 0
@@ -94,5 +101,23 @@ def run(args: argparse.Namespace) -> int:
         return 2
     # An executor hook need not know --jobs or --parallel unless they are used.
     extra = {name: value for name, value in (("jobs", args.jobs), ("parallel", args.parallel)) if value is not None}
+    if args.results:
+        extra["results"] = args.results
     result = runner.execute(plan, recipe, Path(recipe.outputs.dir), **extra)
     return int(result or 0)
+
+
+def _without_imported(plan, recipe, results: list[Path]):
+    """``plan`` less the evaluations that the ``results`` files hold and what only they needed."""
+    from vrkit.report.imported import read_results
+
+    def warn(line: str) -> None:
+        print(line, file=sys.stderr)
+
+    full = build_plan(recipe)  # the files are checked against every evaluation, as the report will
+    imported = read_results(results, {s.key: s.info for s in full if s.kind == "evaluate"}, warn)
+    taken = [s.id for s in plan if s.kind == "evaluate" and s.key in imported]
+    smaller = plan.without(taken)
+    print(f"vrkit run: {len(taken)} evaluation(s) taken from {', '.join(map(str, results))}; "
+          f"{len(plan) - len(smaller)} stage(s) not run for them", file=sys.stderr)
+    return smaller

@@ -149,6 +149,26 @@ class Plan:
                         todo.append(dep)
         return Plan(tuple(s for s in self.stages if s.id in chosen), self.name)
 
+    def without(self, stage_ids: Sequence[str]) -> "Plan":
+        """The plan less ``stage_ids`` and the stages that only they needed, transitively (a
+        training all of whose evaluations are dropped, the transform only that training read, ...).
+
+        A stage nothing in the plan depends on stays (it was chosen for itself, say by ``--only
+        'train/*'``), and so does the report, which reports whatever is finished. Order is kept.
+        """
+        dropped = set(stage_ids) & set(self.ids)
+        dependents: dict[str, list[str]] = {s.id: [] for s in self.stages}
+        for s in self.stages:
+            if s.kind != "report":
+                for dep in s.deps:
+                    if dep in dependents:  # a selected plan may lack a stage's finished inputs
+                        dependents[dep].append(s.id)
+        for s in reversed(self.stages):  # every stage's dependents are decided before it
+            users = dependents[s.id]
+            if s.kind != "report" and users and all(u in dropped for u in users):
+                dropped.add(s.id)
+        return Plan(tuple(s for s in self.stages if s.id not in dropped), self.name)
+
     def format(self) -> str:
         """A table (stage, kind, depends on, key) and the summary line."""
         rows = [("STAGE", "KIND", "DEPENDS ON", "KEY")]

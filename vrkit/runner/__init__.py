@@ -109,6 +109,7 @@ def execute(
     force: Sequence[str] = (),
     jobs: int | None = None,
     parallel: int = 1,
+    results: Sequence[str | os.PathLike] = (),
 ) -> RunSummary:
     """Run the stages of ``plan`` for ``recipe``, writing into ``out_dir``.
 
@@ -125,6 +126,8 @@ def execute(
             run (default :func:`default_jobs`: ``$VRKIT_JOBS``, else one per CPU, up to 8); 1 renders here.
         parallel: stages computed at once, each in a worker process, as soon as their inputs are
             finished (:mod:`vrkit.runner.parallel`); 1 computes them here, one after another.
+        results: ``results.json`` files of other runs whose evaluations the report includes
+            (``vrkit run --results``, which also leaves them out of ``plan``).
 
     Returns:
         a :class:`RunSummary` (``int()`` is the exit status, 0).
@@ -198,7 +201,7 @@ def execute(
             from vrkit.report import write_report
 
             note = write_report(plan, recipe, out, {d: folders[d] for d in stage.deps if d in folders},
-                                extra=folders)
+                                extra=folders, results=results)
             progress.finish(stage.kind, time.perf_counter() - start, note)
             ran.append(stage.id)
             continue
