@@ -31,5 +31,7 @@ trainer:
   # seed), so its seeds are run on whichever machine a session gets, and `vrkit report --results`
   # joins them. `auto` resolves to bf16-mixed on a CPU with AMX and to float32 on one without,
   # which are different stage keys, so seeds from two such machines would never join. Float32 is
-  # the same computation on both. (The learning rate above was chosen in bf16-mixed.)
+  # the same computation on both, up to rounding: the CPU kernels differ by instruction set
+  # (AVX-512 or AVX2), so a rerun elsewhere is not bit for bit the same model, as another seed is
+  # not. (The learning rate above was chosen in bf16-mixed.)
   precision: 32-true
