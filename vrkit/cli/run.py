@@ -1,11 +1,13 @@
 """``vrkit run RECIPE [--set k=v ...] [--plan] [--only PATTERN] [--results FILE] [--out DIR] [--jobs N] [--parallel N]``.
 
 The recipe is validated completely before anything runs (exit 2 and one line on a bad recipe).
-``--plan`` prints the stages and exits 0. ``--results`` takes the evaluations a ``results.json``
-of another run already holds (matched by stage key, as ``vrkit report --results``): they are not
-computed again, nor is anything only they needed, and the report joins them to this run's. Without it the stages go to the executor,
+``--plan`` prints the stages and exits 0. Without it the stages go to the executor,
 ``vrkit.runner.execute(plan, recipe, out_dir)``; until that module exists the plan is printed and
 the command says so and exits 2 rather than pretending to have run anything.
+
+``--results`` takes the evaluations a ``results.json`` of another run already holds (matched by
+stage key, as ``vrkit report --results``): they are not computed again, nor is anything only
+they needed, and the report joins them to this run's.
 """
 
 from __future__ import annotations
