@@ -447,7 +447,8 @@ def _statistics_lines(recipe: Recipe, tables: dict) -> list[str]:
     if tables["comparisons"]:
         lines += ["## Paired comparisons", "",
                   f"Test: {TEST_METHOD}. Differences are `method` minus `against` in IoU (mean and total gap: in percentage "
-                  "points of the gap share). With three seeds a difference needs to be large and consistent to be significant. "
+                  f"points of the gap share). With {len(recipe.seeds)} seeds a difference needs to be large and consistent to be "
+                  "significant. "
                   f"The report runs many tests, so some fall below 5% by chance; the last columns use {FAMILY_METHOD}.", "",
                   tables["comparisons"], ""]
     return lines
