@@ -58,6 +58,7 @@ def test_two_runs_of_one_seed_each_make_the_two_seed_report(two_machines, tmp_pa
     cells = [r for r in merged["summary"] if r["method"] == "source"]
     assert cells and all(r["n"] == 2 for r in cells)
     assert f"results over 2 seeds ({len(_seed_rows(seed0))} read from 1 results file(s)); report in" in note
+    assert "With 2 seeds a difference needs to be large" in (tmp_path / "both" / "report.md").read_text()
     assert "read back from results files" in (tmp_path / "both" / "report.md").read_text()
     assert capsys.readouterr().err == ""
     # without the file the same report lists seed 0 as not run yet
