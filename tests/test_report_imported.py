@@ -60,10 +60,14 @@ def test_two_runs_of_one_seed_each_make_the_two_seed_report(two_machines, tmp_pa
     assert f"results over 2 seeds ({len(_seed_rows(seed0))} read from 1 results file(s)); report in" in note
     assert "With 2 seeds a difference needs to be large" in (tmp_path / "both" / "report.md").read_text()
     assert "read back from results files" in (tmp_path / "both" / "report.md").read_text()
+    assert " Mean over 2 seeds (0, 1) ± " in (tmp_path / "both" / "report.md").read_text()
     assert capsys.readouterr().err == ""
-    # without the file the same report lists seed 0 as not run yet
+    # without the file the same report lists seed 0 as not run yet, and does not claim two seeds per cell
     _report(two_machines, tmp_path / "one")
     assert len(json.loads((tmp_path / "one" / "results.json").read_text())["missing"]) == len(_seed_rows(seed0))
+    for name in ("report.md", "report.html"):
+        text = (tmp_path / "one" / name).read_text()
+        assert "Mean over 2 seeds" not in text and "Mean over the seeds each cell has of 2 (0, 1;" in text
 
 
 def test_results_of_other_settings_are_refused_and_nothing_is_written(two_machines, tmp_path):

@@ -426,12 +426,16 @@ _GAP_COLUMNS = (" Mean gap: the per-target shares averaged over the targets wher
                 "sum(IoU - IoU_source) / sum(IoU_oracle - IoU_source), which weighs each target by its gap.")
 
 
-def _seeds_note(recipe: Recipe) -> str:
+def _seeds_note(recipe: Recipe, incomplete: bool = False) -> str:
     seeds = recipe.seeds
     if len(seeds) < 2:
         return (f" One seed ({seeds[0]}): no interval; run `--set seeds=[0,1,2]` for means with 95% intervals "
                 "(differences of a few points between cells are within seed noise)." + _GAP_COLUMNS)
-    return (f" Mean over {len(seeds)} seeds ({', '.join(map(str, seeds))}) ± the half-width of the {INTERVAL_METHOD}; "
+    # The report of a run still under way must not say that every cell averages every seed.
+    over = (f"the seeds each cell has of {len(seeds)} ({', '.join(map(str, seeds))}; the evaluations not run yet are "
+            "listed at the end, and a cell of one seed has no ±)" if incomplete else
+            f"{len(seeds)} seeds ({', '.join(map(str, seeds))})")
+    return (f" Mean over {over} ± the half-width of the {INTERVAL_METHOD}; "
             "the gap share is computed per seed (that seed's source and oracle), then summarised, and so are both gap "
             "columns." + _GAP_COLUMNS)
 
@@ -458,7 +462,7 @@ def _markdown(recipe, rows, tables, meta, plots, examples, nvs) -> str:
     lines = [f"# vrkit report: {recipe.name}", "", f"Written {meta['written']}. Classes: {', '.join(meta['classes'])}.",
              "Dataset-level IoU (logits > 0) on the test split, per rig. In parentheses: the share of the "
              "source-to-oracle gap the method recovers on that rig, (IoU - IoU_source) / (IoU_oracle - IoU_source)."
-             + _visibility_note(recipe) + _seeds_note(recipe), "", _model_line(meta), "", tables["main"], ""]
+             + _visibility_note(recipe) + _seeds_note(recipe, bool(meta["missing"])), "", _model_line(meta), "", tables["main"], ""]
     lines += _statistics_lines(recipe, tables)
     if meta["missing"]:
         lines += [f"Not run yet: {', '.join(meta['missing'])}", ""]
@@ -504,7 +508,7 @@ def _html(recipe, tables, rows, meta, plots, examples, nvs) -> str:
         "td:first-child,th:first-child{text-align:left}img{max-width:100%;margin:4px 0}</style></head><body>",
         f"<h1>vrkit report: {html.escape(recipe.name)}</h1>",
         f"<p>Written {html.escape(meta['written'])}. Dataset-level IoU (logits &gt; 0) per rig; in parentheses the "
-        f"share of the source-to-oracle gap recovered.{html.escape(_visibility_note(recipe) + _seeds_note(recipe)).replace('`', '')}</p>",
+        f"share of the source-to-oracle gap recovered.{html.escape(_visibility_note(recipe) + _seeds_note(recipe, bool(meta['missing']))).replace('`', '')}</p>",
         f"<p>{html.escape(_model_line(meta)).replace('`', '')}</p>",
         _md_table_to_html(tables["main"]),
     ]
