@@ -80,6 +80,17 @@ def test_results_of_other_settings_are_refused_and_nothing_is_written(two_machin
     assert not out.exists()
 
 
+def test_a_file_of_other_seeds_only_is_refused_saying_which_seeds(two_machines, tmp_path):
+    recipe_file, seed0, seed1 = two_machines
+    recipe, plan = load(recipe_file, [*SMALL, "seeds=[1]", f"outputs.stages={seed1 / 'stages'}"])
+    with pytest.raises(ConfigError) as info:
+        write_report(plan, recipe, tmp_path / "report", results=[seed0 / "results.json"])
+    assert str(info.value) == (f"{seed0 / 'results.json'}: its {len(_seed_rows(seed0))} results are all of seed(s) 0, "
+                               "which this recipe does not run (seeds: 1), so none can be reused; to run seed(s) 1 beside "
+                               "them: --set 'seeds=[0, 1]'")
+    assert not (tmp_path / "report").exists()
+
+
 def _edited(seed0: Path, tmp_path: Path, edit) -> Path:
     data = json.loads((seed0 / "results.json").read_text())
     edit(data["results"])

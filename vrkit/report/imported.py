@@ -69,12 +69,24 @@ def read_results(paths: Sequence[str | Path], evaluations: Mapping[str, Mapping[
             found.setdefault(key, result)
             matched += 1
         if not matched:
-            raise ConfigError(f"none of its {len(rows)} results is an evaluation of this recipe (their stage keys "
-                              "differ: another recipe, other settings, or another vrkit version)", file=where)
+            raise ConfigError(_nothing_matched(rows, evaluations), file=where)
         if matched < len(rows):
             warn(f"vrkit: warning: {where}: {len(rows) - matched} of its {len(rows)} results are not evaluations of "
                  "this recipe (other seeds, settings or vrkit version); left out")
     return found
+
+
+def _nothing_matched(rows: Sequence[Mapping[str, Any]], evaluations: Mapping[str, Mapping[str, Any]]) -> str:
+    """Why no row of a file is in the plan, in the one case the rows themselves can tell: other seeds only."""
+    theirs = sorted({r.get("seed") for r in rows if isinstance(r.get("seed"), int)})
+    ours = sorted({int(info.get("seed", 0)) for info in evaluations.values()})
+    if theirs and not set(theirs) & set(ours):
+        both = sorted(set(theirs) | set(ours))
+        return (f"its {len(rows)} results are all of seed(s) {', '.join(map(str, theirs))}, which this recipe does not "
+                f"run (seeds: {', '.join(map(str, ours))}), so none can be reused; to run seed(s) "
+                f"{', '.join(map(str, ours))} beside them: --set 'seeds={both}'")
+    return (f"none of its {len(rows)} results is an evaluation of this recipe (their stage keys differ: another "
+            "recipe, other settings, or another vrkit version)")
 
 
 def agrees(imported: ImportedResult, metrics: Mapping[str, Any]) -> bool:
