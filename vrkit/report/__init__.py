@@ -432,9 +432,9 @@ def _seeds_note(recipe: Recipe, incomplete: bool = False) -> str:
         return (f" One seed ({seeds[0]}): no interval; run `--set seeds=[0,1,2]` for means with 95% intervals "
                 "(differences of a few points between cells are within seed noise)." + _GAP_COLUMNS)
     # The report of a run still under way must not say that every cell averages every seed.
-    over = (f"the seeds each cell has of {len(seeds)} ({', '.join(map(str, seeds))}; the evaluations not run yet are "
-            "listed at the end, and a cell of one seed has no ±)" if incomplete else
-            f"{len(seeds)} seeds ({', '.join(map(str, seeds))})")
+    listed = ", ".join(map(str, seeds))
+    over = (f"the seeds each cell has of {len(seeds)} ({listed}; the evaluations not run yet are listed at the end, "
+            "and a cell of one seed has no ±)" if incomplete else f"{len(seeds)} seeds ({listed})")
     return (f" Mean over {over} ± the half-width of the {INTERVAL_METHOD}; "
             "the gap share is computed per seed (that seed's source and oracle), then summarised, and so are both gap "
             "columns." + _GAP_COLUMNS)

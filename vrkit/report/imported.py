@@ -81,10 +81,10 @@ def _nothing_matched(rows: Sequence[Mapping[str, Any]], evaluations: Mapping[str
     theirs = sorted({r.get("seed") for r in rows if isinstance(r.get("seed"), int)})
     ours = sorted({int(info.get("seed", 0)) for info in evaluations.values()})
     if theirs and not set(theirs) & set(ours):
-        both = sorted(set(theirs) | set(ours))
+        ours_listed = ", ".join(map(str, ours))
         return (f"its {len(rows)} results are all of seed(s) {', '.join(map(str, theirs))}, which this recipe does not "
-                f"run (seeds: {', '.join(map(str, ours))}), so none can be reused; to run seed(s) "
-                f"{', '.join(map(str, ours))} beside them: --set 'seeds={both}'")
+                f"run (seeds: {ours_listed}), so none can be reused; to run seed(s) {ours_listed} beside them: "
+                f"--set 'seeds={sorted(set(theirs) | set(ours))}'")
     return (f"none of its {len(rows)} results is an evaluation of this recipe (their stage keys differ: another "
             "recipe, other settings, or another vrkit version)")
 
