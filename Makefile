@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.vrkit-installed
 TORCH  ?= torch==2.13.0
 RECIPE ?= recipes/pitch_sweep.yaml
 
-.PHONY: run test plan bench clean-venv
+.PHONY: run test plan bench gpu-check clean-venv
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -28,6 +28,10 @@ plan: $(STAMP)
 
 bench: $(STAMP)
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+
+# One table on a CUDA machine in at most 5 minutes (benchmarks/gpu_check.py); one line and exit 0 without CUDA.
+gpu-check: $(STAMP)
+	$(BIN)/python benchmarks/gpu_check.py
 
 clean-venv:
 	rm -rf $(VENV)
