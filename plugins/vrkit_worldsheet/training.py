@@ -11,6 +11,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from vrkit.data import Frame
 from vrkit.errors import DataError
+from vrkit.training import per_rank_batch
 from vrkit_worldsheet.geometry import camera_models, relative_pose, render_lattice
 from vrkit_worldsheet.losses import combine_errors, masked_mean, photometric_error
 
@@ -175,7 +176,9 @@ def fit_worldsheet(synth, frames: Sequence[Frame], trainer: dict[str, Any]) -> N
     data = SequenceTriplets(frames, synth.depth_masks)
     for i in range(len(data)):  # register the rigs before the module is built
         data._rig_index(data.frames[data.items[i][0]].rig)
-    loader = DataLoader(data, batch_size=min(synth.optim["batch_size"], len(data)), shuffle=True, collate_fn=_collate, num_workers=0)
+    # The option is the global batch: under DDP each process loads its share.
+    batch = per_rank_batch(synth.optim["batch_size"], trainer, key="worldsheet option batch_size")
+    loader = DataLoader(data, batch_size=min(batch, len(data)), shuffle=True, collate_fn=_collate, num_workers=0)
     kwargs = {"logger": False, "enable_checkpointing": False, "enable_model_summary": False, "gradient_clip_val": 5.0, **trainer}
     # A trainer that sets its own length (the conformance kit's few steps) wins over the option.
     if synth.optim["max_steps"] is not None and "max_steps" not in trainer:

@@ -356,6 +356,7 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any, origin: dict[tupl
     experiments, skipped = _evaluation_only(cfg, experiments, checkpoint, ctx)
     _check_steps(cfg, experiments, checkpoint, ctx)
     _check_trainer(cfg["trainer"], ctx)
+    _check_global_batch(cfg["trainer"], train, experiments, ctx)
     trainer, fit_trainer = resolve_precision(cfg["trainer"], model.cls)
     stages = cfg["outputs"].get("stages")
     outputs = OutputsSpec(dir=Path(cfg["outputs"]["dir"]), stages=None if stages is None else Path(stages),
@@ -746,6 +747,21 @@ def _check_trainer(trainer: dict, ctx: Context) -> None:
             best = closest(key, known)
             hint = f"; did you mean {best!r}?" if best else ""
             raise ctx.error(("trainer", key), f"lightning.Trainer has no argument {key!r}{hint}")
+
+
+def _check_global_batch(trainer: dict, train: TrainSpec, experiments, ctx: Context) -> None:
+    """``train.batch_size`` is the global batch: refused now when the DDP processes cannot share it evenly."""
+    from vrkit.training.distributed import per_rank_batch
+
+    specs = [(("train", "batch_size"), train)] + [(("experiments", i, "train", "batch_size"), exp.train)
+                                                   for i, exp in enumerate(experiments) if exp.train is not None]
+    for path, spec in specs:
+        if spec.max_steps == 0:
+            continue
+        try:
+            per_rank_batch(spec.batch_size, trainer)
+        except ConfigError as err:
+            raise ctx.error(path, err.message) from None
 
 
 def _check_stride(model: PluginRef, train: TrainSpec, source, targets, ctx: Context, size_path: tuple) -> None:

@@ -31,6 +31,7 @@ from typing import Any, Callable, Sequence
 from vrkit.errors import ConfigError, PluginFailure, VrkitError
 from vrkit.recipes import Plan, Recipe, Stage
 from vrkit.recipes.plan import STAGE_KINDS
+from vrkit.runner.ddp import compute_in_processes, stage_processes
 from vrkit.runner.parallel import usable_cpus
 from vrkit.runner.progress import Progress, format_seconds
 from vrkit.runner.store import LOCKS, OutputError, StageStore, os_error
@@ -364,7 +365,10 @@ def _compute(recipe: Recipe, stage: Stage, folders: dict[str, Path], progress: P
     start = time.perf_counter()
     ctx = StageContext(recipe, stage, {d: folders[d] for d in stage.deps}, tmp, progress.update, adapters=adapters)
     try:
-        summary = RUNNERS[stage.kind](ctx)
+        if stage_processes(recipe, stage) > 1:  # Lightning DDP: the training's own processes
+            summary = compute_in_processes(recipe, stage, ctx.deps, tmp)
+        else:
+            summary = RUNNERS[stage.kind](ctx)
     except OSError as err:
         raise os_error(err, tmp.parent) from None
     except PluginFailure as err:

@@ -40,8 +40,9 @@ from vrkit.runner.data import (
     save_prepared,
 )
 from vrkit.runner.parallel import NO_BAR_ENV
+from vrkit.training.distributed import per_rank_batch
 
-__all__ = ["StageContext", "RUNNERS", "MODEL_FILE", "METRICS_FILE", "EXAMPLES_FILE", "load_model"]
+__all__ = ["StageContext", "RUNNERS", "train_spec", "MODEL_FILE", "METRICS_FILE", "EXAMPLES_FILE", "load_model"]
 
 MODEL_FILE = "model.pt"
 METRICS_FILE = "metrics.json"
@@ -349,11 +350,16 @@ def data_u8(images: torch.Tensor) -> torch.Tensor:
 # -- train -------------------------------------------------------------------------------------
 
 
+def train_spec(recipe: Recipe, stage: Stage):
+    """The ``train`` settings of ``stage``'s experiment: its own block, else the recipe's."""
+    name = stage.info.get("experiment")
+    exp = recipe.experiment(name) if name else None
+    return exp.train if exp is not None and exp.train is not None else recipe.train
+
+
 def _train_spec(ctx: StageContext):
-    r = ctx.recipe
     name = ctx.stage.info.get("experiment")
-    exp = r.experiment(name) if name else None
-    return (exp.train if exp is not None and exp.train is not None else r.train), exp
+    return train_spec(ctx.recipe, ctx.stage), ctx.recipe.experiment(name) if name else None
 
 
 def _native_size(data: dict[str, Any]) -> tuple[int, int]:
@@ -447,10 +453,6 @@ def training_setup(ctx: StageContext) -> TrainingSetup:
 
     task = BEVTask(model, loss=spec.loss, pos_weight=spec.pos_weight, optimizer=spec.optimizer, lr=spec.lr, weight_decay=spec.weight_decay,
                    schedule=spec.schedule, min_visibility=r.min_visibility or None, eval_names=[], val_names=[])
-    generator = torch.Generator().manual_seed(ctx.seed)
-    loader = DataLoader(dataset, batch_size=spec.batch_size, shuffle=True, num_workers=spec.num_workers,
-                        persistent_workers=spec.num_workers > 0, drop_last=len(dataset) > spec.batch_size,
-                        generator=generator)
     options = {"logger": False, "enable_checkpointing": False, "enable_model_summary": False,
                "num_sanity_val_steps": 0, "limit_val_batches": 0, "default_root_dir": str(ctx.out / "lightning"),
                # Lightning's bar redraws every step; into a log file that is thousands of lines per
@@ -460,6 +462,13 @@ def training_setup(ctx: StageContext) -> TrainingSetup:
     options["max_steps"] = spec.max_steps
     if spec.gradient_clip_val is not None:
         options["gradient_clip_val"] = spec.gradient_clip_val
+    # train.batch_size is the global batch: under DDP each process loads its share of it (and
+    # Lightning's DistributedSampler gives each a different part of the data).
+    batch = per_rank_batch(spec.batch_size, options)
+    generator = torch.Generator().manual_seed(ctx.seed)
+    loader = DataLoader(dataset, batch_size=batch, shuffle=True, num_workers=spec.num_workers,
+                        persistent_workers=spec.num_workers > 0, drop_last=len(dataset) > spec.batch_size,
+                        generator=generator)
     return TrainingSetup(model, task, loader, dataset, spec, mode, options)
 
 
