@@ -1,4 +1,4 @@
-"""``vrkit run RECIPE [--set k=v ...] [--plan] [--only PATTERN] [--results FILE] [--out DIR] [--jobs N] [--parallel N]``.
+"""``vrkit run RECIPE [--set k=v ...] [--plan] [--only PATTERN] [--results FILE] [--out DIR] [--jobs N] [--parallel N] [--executor local|ray]``.
 
 The recipe is validated completely before anything runs (exit 2 and one line on a bad recipe).
 ``--plan`` prints the stages and exits 0. Without it the stages go to the executor,
@@ -55,6 +55,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser.add_argument("--json", action="store_true", help="with --plan: print the plan as one JSON object")
     parser.add_argument("--schema", action="store_true", help="print the recipe reference (every field) and exit")
     parser.add_argument("--jobs", type=int, metavar="N", help="processes that render frames (default: $VRKIT_JOBS, else one per CPU, up to 8)")
+    parser.add_argument("--executor", choices=("local", "ray"), default="local",
+                        help="where stages are computed: local (this process, or --parallel workers; the default) or "
+                        "ray (Ray tasks on the cluster at $RAY_ADDRESS, else on a local Ray started for the run)")
     parser.add_argument("--parallel", type=int, metavar="N",
                         help="compute up to N stages at once, each in a worker process with 1/N of the CPU threads, "
                         "as their inputs finish (default 1)")
@@ -76,6 +79,18 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         overrides.append(f"outputs.dir={json.dumps(args.out)}")  # a JSON string is a YAML scalar: no surprises
     recipe = load_recipe(args.recipe, overrides)
+    from vrkit.runner import ddp
+
+    launch = ddp.current_launch(recipe.trainer)
+    if launch.external and launch.rank != 0 and not args.plan:
+        # torchrun / srun started this command once per rank: rank 0 runs the recipe, the others
+        # only train, each training rank 0 hands them.
+        return ddp.follow(launch)
+    if launch.external and (args.executor != "local" or (args.parallel or 1) > 1):
+        print(f"vrkit run: error: started by a launcher of {launch.size} processes (torchrun, srun), the run computes "
+              "its stages one at a time in rank 0; drop --executor ray and --parallel, or run without the launcher",
+              file=sys.stderr)
+        return 2
     if recipe.skipped:
         print(f"vrkit: evaluation only (train.max_steps: 0 with model.checkpoint): skipping {', '.join(recipe.skipped)}, "
               "which must train", file=sys.stderr)
@@ -105,8 +120,15 @@ def run(args: argparse.Namespace) -> int:
     extra = {name: value for name, value in (("jobs", args.jobs), ("parallel", args.parallel)) if value is not None}
     if args.results:
         extra["results"] = args.results
-    result = runner.execute(plan, recipe, Path(recipe.outputs.dir), **extra)
-    return int(result or 0)
+    if args.executor != "local":
+        extra["executor"] = args.executor
+    if not launch.external:
+        return int(runner.execute(plan, recipe, Path(recipe.outputs.dir), **extra) or 0)
+    ddp.LEADER = ddp.Leader(launch)
+    try:
+        return int(runner.execute(plan, recipe, Path(recipe.outputs.dir), **extra) or 0)
+    finally:
+        ddp.LEADER.stop()  # the other ranks exit with this run, whatever its end
 
 
 def _without_imported(plan, recipe, results: list[Path]):

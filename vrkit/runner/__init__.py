@@ -32,6 +32,7 @@ from vrkit.errors import ConfigError, PluginFailure, VrkitError
 from vrkit.recipes import Plan, Recipe, Stage
 from vrkit.recipes.plan import STAGE_KINDS
 from vrkit.runner.ddp import compute_in_processes, stage_processes
+from vrkit.runner.executors import Executor, RunState, make_executor
 from vrkit.runner.parallel import usable_cpus
 from vrkit.runner.progress import Progress, format_seconds
 from vrkit.runner.store import LOCKS, OutputError, StageStore, os_error
@@ -111,6 +112,7 @@ def execute(
     jobs: int | None = None,
     parallel: int = 1,
     results: Sequence[str | os.PathLike] = (),
+    executor: str | Executor = "local",
 ) -> RunSummary:
     """Run the stages of ``plan`` for ``recipe``, writing into ``out_dir``.
 
@@ -129,6 +131,9 @@ def execute(
             finished (:mod:`vrkit.runner.parallel`); 1 computes them here, one after another.
         results: ``results.json`` files of other runs whose evaluations the report includes
             (``vrkit run --results``, which also leaves them out of ``plan``).
+        executor: where the stages are computed (``--executor``): ``"local"`` (this process, or
+            ``parallel`` workers of this machine), ``"ray"`` (Ray tasks on the cluster at
+            ``RAY_ADDRESS``, or on a local Ray), or an :class:`~vrkit.runner.executors.Executor`.
 
     Returns:
         a :class:`RunSummary` (``int()`` is the exit status, 0).
@@ -139,6 +144,8 @@ def execute(
         VrkitError: from a stage (unrenderable rig, empty split, ...), with one line.
     """
     out = Path(out_dir)
+    if isinstance(executor, str):
+        executor = make_executor(executor, parallel if executor == "local" or parallel > 1 else None)
     jobs = default_jobs() if jobs is None else jobs  # a bad $VRKIT_JOBS is refused before anything is written
     check_run_folder(out)
     stages = stages_dir(recipe, out)
@@ -183,32 +190,29 @@ def execute(
     # a shared one that cannot be written must not leave an empty run folder either.
     _check_writable(stages)
     _check_writable(out)
-    progress = Progress([s.kind for s in todo], stream=stream, quiet=quiet, parallel=parallel)
+    progress = Progress([s.kind for s in todo], stream=stream, quiet=quiet, parallel=executor.slots)
     for stage_id in reused:
         _recorded_seconds(progress, store, folders[stage_id])
     if reused and not quiet:
         progress._print(f"{len(reused)} of {len(plan)} stages already done in {stages}; {len(todo)} to run")
     ran: list[str] = []
     t0 = time.perf_counter()
-    _render_ahead(recipe, todo, adapters, progress, jobs)
-    computing = [s for s in todo if s.kind != "report"]
-    in_parallel = parallel > 1 and len(computing) > 1
-    if in_parallel:
-        _compute_in_parallel(computing, recipe, store, out, folders, progress, parallel, quiet, ran, reused)
-    for stage in [s for s in todo if s.kind == "report"] if in_parallel else todo:  # the rest computed above
+    run = RunState(recipe, store, out, folders, progress, adapters, quiet, ran, reused)
+    try:
+        if executor.renders_ahead:
+            _render_ahead(recipe, todo, adapters, progress, jobs)
+        executor.compute([s for s in todo if s.kind != "report"], run)
+    finally:
+        executor.close()
+    for stage in [s for s in todo if s.kind == "report"]:  # on whatever is finished; it lists the rest
         progress.start(stage.id, stage.kind)
         start = time.perf_counter()
-        if stage.kind == "report":
-            from vrkit.report import write_report
+        from vrkit.report import write_report
 
-            note = write_report(plan, recipe, out, {d: folders[d] for d in stage.deps if d in folders},
-                                extra=folders, results=results)
-            progress.finish(stage.kind, time.perf_counter() - start, note)
-            ran.append(stage.id)
-            continue
-        folders[stage.id], computed = store.run(stage.kind, stage.id, stage.key,
-                                                functools.partial(_compute, recipe, stage, folders, progress, adapters, out))
-        _count(stage, computed, time.perf_counter() - start, progress, ran, reused)
+        note = write_report(plan, recipe, out, {d: folders[d] for d in stage.deps if d in folders},
+                            extra=folders, results=results)
+        progress.finish(stage.kind, time.perf_counter() - start, note)
+        ran.append(stage.id)
     total = time.perf_counter() - t0
     if not quiet:
         progress._print(f"finished {len(ran)} stage(s), reused {len(reused)}, in {format_seconds(total)}; outputs in {out}")
@@ -221,49 +225,6 @@ def _count(stage: Stage, computed: bool, seconds: float, progress: Progress, ran
     (ran if computed else reused).append(stage.id)
     progress.finish(stage.kind, seconds, "" if computed else "computed by another run, reused",
                     stage_id=stage.id if named else "")
-
-
-def _compute_in_parallel(stages: Sequence[Stage], recipe: Recipe, store: StageStore, out: Path, folders: dict[str, Path],
-                         progress: Progress, parallel: int, quiet: bool, ran: list[str], reused: list[str]) -> None:
-    """``--parallel``: compute ``stages`` in worker processes, each as soon as its inputs are finished."""
-    from concurrent.futures.process import BrokenProcessPool
-
-    from vrkit.runner.parallel import compute_in_worker, run_ready_stages, start_workers, stop_workers
-
-    started: dict[str, float] = {}
-
-    def begin(stage: Stage) -> None:
-        started[stage.id] = time.perf_counter()
-        progress.start(stage.id, stage.kind)
-
-    def end(stage: Stage, folder: Path, computed: bool) -> None:
-        _count(stage, computed, time.perf_counter() - started[stage.id], progress, ran, reused, named=True)
-
-    computing: list[str] = []  # when the first stage failed: it and those running beside it
-
-    def failed(stage: Stage, err: BaseException, running: Sequence[Stage]) -> None:
-        if not computing:
-            computing.extend([stage.id] + [s.id for s in running])
-        # The error line itself comes once they are done, which may take a while.
-        if running and not isinstance(err, BrokenProcessPool):
-            progress._print(f"vrkit: stage {stage.id} failed; waiting for the {len(running)} stage(s) running beside it "
-                            f"to finish ({', '.join(s.id for s in running)}), then stopping")
-
-    pool = start_workers(parallel, PARALLEL_CONTEXT)
-    try:
-        run_ready_stages(stages, folders,
-                         lambda stage, deps: pool.submit(compute_in_worker, recipe, stage, deps, store.root, out, quiet),
-                         parallel, on_start=begin, on_finish=end, on_failure=failed)
-    except KeyboardInterrupt:
-        stop_workers(pool)  # what they were writing is left in .tmp folders, which the next run removes
-        raise
-    except BrokenProcessPool:  # a worker was killed (the out-of-memory killer, a signal): no traceback to show
-        # The pool then fails every running stage at once, so which one's worker died is unknown.
-        raise VrkitError(f"a --parallel worker process died (killed by a signal, or out of memory?) while computing "
-                         f"{', '.join(sorted(computing))}; the stages finished before are kept, and a rerun resumes "
-                         "after them") from None
-    finally:
-        pool.shutdown(wait=False, cancel_futures=True)
 
 
 #: How ``--parallel`` starts its workers (tests fork, to keep their in-memory plugins and patches).

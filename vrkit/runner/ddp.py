@@ -223,6 +223,14 @@ def compute_in_processes(recipe: Recipe, stage: Stage, deps: Mapping[str, Path],
     return outcome["summary"]
 
 
+def _world_size() -> int:
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_world_size()
+    return int(os.environ.get("WORLD_SIZE", 1))
+
+
 def main(argv: list[str] | None = None) -> int:
     """The job script: run the stage function of JOB on this rank; rank 0 keeps the outputs."""
     from lightning.pytorch.utilities.rank_zero import rank_zero_only
@@ -239,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             summary = RUNNERS[stage.kind](ctx)
             # The record says how the stage was computed: the report and the tests read it.
-            outcome: dict[str, Any] = {"summary": {**summary, "processes": int(os.environ.get("WORLD_SIZE", 1))}}
+            outcome: dict[str, Any] = {"summary": {**summary, "processes": _world_size()}}
         except BaseException as err:  # noqa: BLE001 - handed back to the stage's process, as it is
             outcome = {"error": _picklable(err) if isinstance(err, Exception) else err,  # KeyboardInterrupt stays one
                        "traceback": "".join(traceback.format_exception(type(err), err, err.__traceback__))}
