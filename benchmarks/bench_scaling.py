@@ -50,9 +50,11 @@ Processes (1, 2):
   ``train.batch_size`` is the global batch, so both take the same samples per step), after an
   untimed run of its prepare stage into a shared stage store; the time of a step is the train
   stage's own ``seconds`` in ``done.json`` over its steps, beside the command's wall time.
-- Ray: the recipe's train and evaluate stages (three trainings, five evaluations) with
-  ``vrkit run --executor ray`` against ``--executor local`` (one stage at a time), each run
-  under a seed of its own so no run reuses another's trainings.
+- Ray: the recipe's train and evaluate stages (three trainings, five evaluations, the report)
+  with ``vrkit run --executor ray`` and ``--executor local``, each with ``--parallel 1`` and
+  ``2`` (stages at once, each with that share of the CPU threads), after an untimed run of the
+  prepare stages into the shared store; each run under a seed of its own so that no run reuses
+  another's trainings. A local Ray is started by each run (``RAY_ADDRESS`` unset).
 Both are skipped with one line when this build of vrkit lacks the feature.
 
 Every figure in this file's output is from one machine at one time: time it while nothing else
@@ -499,14 +501,11 @@ def scaled_label(cfg: Config, axis: str, stage: str) -> str:
 
 def ddp_available() -> str | None:
     """None when this build runs DDP trainings, else why not (one line)."""
-    import vrkit
+    import importlib.util
 
-    root = Path(vrkit.__file__).parent
-    for path in root.rglob("*.py"):
-        text = path.read_text(errors="ignore")
-        if "LOCAL_RANK" in text or "is_global_zero" in text or "global_rank" in text:
-            return None
-    return "DDP not available in this build (vrkit has no rank guard: a DDP run would deadlock, issue 30 part 1)"
+    if importlib.util.find_spec("vrkit.runner.ddp") is not None:
+        return None
+    return "DDP not available in this build (no vrkit.runner.ddp: a DDP run would deadlock, issue 30 part 1)"
 
 
 def ray_available() -> str | None:
@@ -583,22 +582,29 @@ def processes_rows(base: Config, tmp: Path, ddp_steps: int, timeout: float, do_d
         print(f"  Ray: {why}")
     elif prepare(tmp / "ray-prep", ["prepare/*"]):
         rows = {}
-        for seed, (label, flags) in enumerate((("local executor", ["--executor", "local"]),
-                                               ("ray executor", ["--executor", "ray"])), start=10):
+        runs = [(f"{name} executor, --parallel {n}", ["--executor", name, "--parallel", str(n)])
+                for n in (1, 2) for name in ("local", "ray")]
+        for seed, (label, flags) in enumerate(runs, start=10):
             run_dir = tmp / f"ray-{seed}"
             extra = [f"outputs.dir={run_dir}", f"seeds=[{seed}]", f"train.max_steps={ddp_steps}",
                      "experiments=[{kind: source}, {kind: source_star}, {kind: oracle}]"]
-            code, wall, peak, tail = run_child(cmd(extra, *flags), timeout, env={"RAY_ADDRESS": ""} if "ray" in flags else None)
+            env = {"RAY_ADDRESS": ""} if "ray" in flags else None  # a local Ray for the run, whatever the shell has
+            code, wall, peak, tail = run_child(cmd(extra, *flags), timeout, env=env)
             if code != 0:
                 state = "timed out" if code is None else f"exit {code}"
                 print(f"  {label}: failed ({state}): {tail.splitlines()[-1] if tail else ''}")
                 continue
             rows[label] = (wall, peak)
-        if "local executor" in rows:
-            w1 = rows["local executor"][0]
+        base_label = "local executor, --parallel 1"
+        if base_label in rows:
+            w1 = rows[base_label][0]
             for label, (wall, peak) in rows.items():
-                print(f"  {label}: 3 trainings of {ddp_steps} steps + 5 evaluations + report: {wall:.1f} s (the command); "
-                      f"peak {peak:.0f} MB (process tree)  ratio to local {wall / w1:.2f}")
+                same = rows.get(label.replace("ray", "local"))
+                vs = f", ray / local at the same --parallel {wall / same[0]:.2f}" if "ray" in label and same else ""
+                print(f"  {label:<30} 3 trainings of {ddp_steps} steps, 5 evaluations, the report: {wall:6.1f} s (the command), "
+                      f"peak {peak:5.0f} MB (process tree); ratio to local --parallel 1 {wall / w1:.2f}{vs}")
+            print("    the command's time includes its start-up (imports, plan, data adapters) and, for Ray, starting a "
+                  "local Ray (about 3 s) and checking the store from each node")
 
 
 def _train_seconds(store: Path, overrides_: list[str]) -> float | None:
