@@ -509,7 +509,7 @@ def ddp_available() -> str | None:
 
 
 def ray_available() -> str | None:
-    help_text = subprocess.run([sys.executable, "-m", "vrkit", "run", "--help"], capture_output=True, text=True).stdout
+    help_text = subprocess.run(vrkit_cmd() + ["run", "--help"], capture_output=True, text=True).stdout
     if "--executor" not in help_text:
         return "Ray executor not available in this build (vrkit run has no --executor)"
     try:
@@ -521,7 +521,7 @@ def ray_available() -> str | None:
 
 def vrkit_cmd() -> list[str]:
     exe = Path(sys.executable).with_name("vrkit")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "vrkit"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-c", "import sys; from vrkit.cli.main import main; sys.exit(main())"]
 
 
 def processes_rows(base: Config, tmp: Path, ddp_steps: int, timeout: float, do_ddp: bool, do_ray: bool) -> None:
@@ -573,8 +573,8 @@ def processes_rows(base: Config, tmp: Path, ddp_steps: int, timeout: float, do_d
                       f"speed-up {s1 / seconds:.2f}x (ideal {n}x), efficiency {s1 / seconds / n:.0%}")
             if 2 in rows:
                 k = math.log(rows[2][1] / s1) / math.log(2)
-                print(f"    exponent of time vs processes {k:.2f} (ideal -1; 0: no gain). Two ranks on two cores each get one "
-                      "thread where one process had two, and add a gradient all-reduce (gloo) per step")
+                print(f"    exponent of time vs processes {k:.2f} (ideal -1; 0: no gain); a step's time is the train stage's "
+                      "trainer.fit time over its steps, Lightning's set-up of the processes included")
 
     if not do_ray:
         print("  Ray: skipped (--no-ray)")
@@ -670,7 +670,8 @@ def main() -> None:
         author_scenes(list(configs), tmp, args.steps, args.fit_steps)
         if not args.no_warmup:  # first-call costs (imports, allocator, Embree and oneDNN set-up) out of the 1x runs
             measure_config(replace(base, scenes=1, frames_per_scene=2, batch=2, fit_batch=2), tmp, 3, 3, -1)
-        print(f"  scenes authored and one warm-up run in {time.perf_counter() - t:.0f} s (not counted)", flush=True)
+        print(f"  scenes authored{'' if args.no_warmup else ' and one warm-up run'} in {time.perf_counter() - t:.0f} s (not counted)",
+              flush=True)
         measured: dict[Config, dict[str, list]] = {c: {st: [] for st in STAGES} for c in configs}
         for r in range(args.rounds):
             for cfg in configs:  # every configuration once per round: a busy machine slows them alike

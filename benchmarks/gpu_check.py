@@ -60,8 +60,9 @@ def no_cuda_line() -> str | None:
 
 
 def vrkit_cmd() -> list[str]:
-    exe = Path(sys.executable).with_name("vrkit")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "vrkit"]
+    from bench_scaling import vrkit_cmd as cmd
+
+    return cmd()
 
 
 def run(cmd: list[str], timeout: float) -> tuple[int | None, float, str]:
@@ -153,7 +154,7 @@ def _train_summaries(recipe, plan) -> list[tuple[str, dict]]:
                     out.append((sid, summary))
             except (OSError, ValueError, KeyError):
                 continue
-    return sorted(out)
+    return sorted(out, key=lambda item: (item[0] != "train/source", item[0]))
 
 
 # -- the reference models ----------------------------------------------------------------------------
