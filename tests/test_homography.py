@@ -120,3 +120,21 @@ def test_bad_options_are_refused():
 @parametrize_with_checks([HomographySynthesizer])
 def test_vrkit_conformance(plugin, check):
     check(plugin)
+
+
+def test_synthesized_images_stay_within_0_1_on_a_four_camera_rig():
+    # Found by benchmarks/bench_scaling.py: bilinear weights that sum to 1 + 1 ulp lifted white
+    # pixels to 1.0000001, which the runner's check of synthesized frames refuses.
+    import math
+
+    import torch
+
+    from vrkit.data import Frame
+    from vrkit.rig import RigSpec, preset
+    from vrkit_homography import HomographySynthesizer
+
+    six = preset("nuscenes_6cam")
+    rig = RigSpec("four", tuple(six.camera(n) for n in ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK"))).resized(176, 96)
+    frame = Frame(images=torch.ones(4, 3, 96, 176), rig=rig)
+    out = HomographySynthesizer().synthesize(frame, rig.perturb(pitch=math.radians(-4)))
+    assert float(out.images.max()) <= 1.0 and float(out.images.min()) >= 0.0

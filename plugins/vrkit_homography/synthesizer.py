@@ -94,7 +94,8 @@ class HomographySynthesizer(ViewSynthesizer):
         width, height = target.cameras[0].width, target.cameras[0].height
         warped, valid = self.warp(images[None], K_s[None], T_s[None], K_t[None], T_t[None], (height, width))
         return frame.replace(
-            images=warped[0].to(dtype),
+            # Bilinear weights summing to 1 + 1 ulp can lift a white pixel just above 1.
+            images=warped[0].clamp(0, 1).to(dtype),
             rig=target,
             valid=valid[0],
             depth=None,
