@@ -235,7 +235,8 @@ def ddp_rows(args, tmp: Path) -> list[list[str]]:
             rows.append([label, "timed out" if code is None else f"failed (exit {code})", f"{wall:.0f} s", "-", last])
             continue
         summary = next((json.loads(p.read_text()).get("summary", {}) for p in (out / "stages" / "train").glob("*/done.json")), {})
-        rows.append([label, "ok", f"{wall:.0f} s", "-", f"train/source: {summary.get('steps')} steps in {summary.get('seconds')} s"])
+        rows.append([label, "ok", f"{wall:.0f} s", "-", f"train/source: {summary.get('steps')} steps in {summary.get('seconds')} s, "
+                     f"{summary.get('processes', 1)} process(es)"])
     return rows
 
 
