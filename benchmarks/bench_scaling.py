@@ -416,7 +416,7 @@ def verdict(stage: str, ws: list[float], ts: list[float], mem: list[float | None
     k = exponent(ws, ts)
     fixed, marginal = line(ws, ts)
     local = [math.log(ts[i + 1] / ts[i]) / math.log(ws[i + 1] / ws[i]) for i in range(len(ws) - 1)]
-    steps = ", ".join(f"{ws[i] / ws[0]:g}x->{ws[i + 1] / ws[0]:g}x {e:.2f}" for i, e in enumerate(local))
+    steps = ", ".join(f"{ws[i] / ws[0]:.2g}x->{ws[i + 1] / ws[0]:.2g}x {e:.2f}" for i, e in enumerate(local))
     if any(e < 0 for e in local):
         return (f"time fell while the work grew (local exponents {steps}): the machine's noise is larger than "
                 "the work's cost here; rerun on an idle machine")
@@ -433,8 +433,8 @@ def verdict(stage: str, ws: list[float], ts: list[float], mem: list[float | None
         crossed = l3 is not None and mem[-1] > l3 >= mem[0]
         mem_note = f"; peak memory {mem[0]:.0f} -> {mem[-1]:.0f} MB" + (
             f" (largest CPU cache {l3:.0f} MB: {'crossed' if crossed else 'not crossed'} on the way)" if l3 else "")
-    where = next((f"{ws[i]:g}x" for i, e in enumerate(local) if e > 1.15), f"{ws[-1]:g}x")
-    return (f"superlinear from {where} (local exponents {steps}): time per unit at {ws[-1]:g}x is "
+    where = next((f"{ws[i]:.2g}x" for i, e in enumerate(local) if e > 1.15), f"{ws[-1]:.2g}x")
+    return (f"superlinear from {where} (local exponents {steps}): time per unit at {ws[-1]:.2g}x is "
             f"{growth[-1]:.2f}x the 1x one{mem_note}; a loaded machine also looks superlinear: rerun when idle")
 
 
@@ -448,6 +448,11 @@ def _l3_mb() -> float | None:
         except (OSError, ValueError, IndexError):
             continue
     return max(sizes) if sizes else None
+
+
+def fmt_unit(seconds: float, unit: str) -> str:
+    """Time per unit, in ms below 10 s."""
+    return f"{seconds * 1e3:.3g} ms/{unit}" if seconds < 10 else f"{seconds:.3g} s/{unit}"
 
 
 def fmt_s(s: float) -> str:
@@ -472,15 +477,15 @@ def print_axis(axis: str, base: Config, results: dict[int, dict[str, list[tuple[
             spread = f" [{fmt_s(min(x for x, _ in r)).strip()}-{fmt_s(max(x for x, _ in r)).strip()}]" if len(r) > 1 else ""
             memtxt = f"{m:6.0f} MB" if m is not None else "   n/a"
             print(f"    {s}x {scaled_label(scaled(base, axis, s), axis, stage):<22} {fmt_s(t)}{spread}  "
-                  f"{t / w * 1e3:9.2f} ms/{unit:<10} ratio to 1x {t / ts[0]:5.2f}  peak +{memtxt}")
+                  f"{fmt_unit(t / w, unit):>22}  ratio to 1x {t / ts[0]:5.2f}  peak +{memtxt}")
         if len(scales) >= 2:
             fixed, marginal = line(rel, ts)
             word = verdict(stage, rel, ts, mem)
             print(f"    exponent {exponent(rel, ts):.2f}; time = {fmt_s(fixed).strip()} + {fmt_s(marginal).strip()} x (work / 1x work); "
                   f"{word}")
-            per = " / ".join(f"{t / w * 1e3:.3g}" for t, w in zip(ts, ws))
+            per = " / ".join(fmt_unit(t / w, unit) for t, w in zip(ts, ws))
             peaks = " / ".join("n/a" if m is None else f"{m:.0f}" for m in mem)
-            SUMMARY.append(f"| {stage} | {axis} | {fmt_s(ts[0]).strip()} | {per} ms/{unit} | {exponent(rel, ts):.2f} | "
+            SUMMARY.append(f"| {stage} | {axis} | {fmt_s(ts[0]).strip()} | {per} | {exponent(rel, ts):.2f} | "
                            f"{fmt_s(fixed).strip()} | {peaks} | {word.split(' (')[0]} |")
 
 
