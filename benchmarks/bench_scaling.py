@@ -400,15 +400,15 @@ def line(ws: list[float], ts: list[float]) -> tuple[float, float]:
     return float(a), float(b)
 
 
-#: Where a stage's fixed cost comes from, and what grows faster than its work (read from the code).
+#: What each stage does once, whatever the axis (read from the code): where a fixed cost can come from.
 WHY_FIXED = {
-    "render": "loading each scene (the USD stage and its BVH) once per scene, whatever its frames",
-    "prepare": "writing frames.pt and hashing the labels",
-    "fit worldsheet": "per-step work that does not grow with the frames (optimiser, lattice set-up)",
-    "transform homography": "the stage's two example target views, rendered (two scene loads), and the sampling grid of each new calibration",
-    "transform worldsheet": "the stage's two example target views, rendered (two scene loads), and loading the fitted network",
-    "train step": "per-step work that does not grow with the batch (optimiser step over the weights, pooling plan, Lightning's hooks)",
-    "evaluate": "loading the model and building the loader and metrics",
+    "render": "loading each scene (reading its USD stage, building its BVH) once for all its frames and cameras",
+    "prepare": "building the adapter's frame list and the label rasteriser, and one torch.save of frames.pt",
+    "fit worldsheet": "the optimiser step over the network's weights and Lightning's per-step hooks",
+    "transform homography": "the stage's two example target views, rendered from their scenes, and a sampling grid per calibration",
+    "transform worldsheet": "the stage's two example target views, rendered from their scenes, and loading the fitted network",
+    "train step": "the optimiser step over the model's weights and Lightning's per-step hooks",
+    "evaluate": "loading the model and building the loader and the metrics",
 }
 
 
@@ -424,8 +424,8 @@ def verdict(stage: str, ws: list[float], ts: list[float], mem: list[float | None
         return f"linear (local exponents {steps})"
     if k < 0.9 or (local and local[0] < 0.85):
         share = fixed / ts[0] if fixed > 0 else 0.0
-        return (f"sublinear (local exponents {steps}): a fixed cost of {fixed:.3g} s ({share:.0%} of the 1x time; "
-                f"from {WHY_FIXED[stage]}) is shared by more work as it grows")
+        return (f"sublinear (local exponents {steps}): a fixed cost of {fixed:.3g} s ({share:.0%} of the 1x time) is shared "
+                f"by more work as it grows; what this stage does once: {WHY_FIXED[stage]}")
     growth = [ts[i] / ws[i] / (ts[0] / ws[0]) for i in range(len(ws))]
     mem_note = ""
     if all(m is not None for m in mem):
