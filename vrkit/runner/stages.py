@@ -507,7 +507,7 @@ def run_train(ctx: StageContext) -> dict[str, Any]:
     loss = trainer.callback_metrics.get("train/loss")
     return {"steps": int(trainer.global_step), "frames": len(setup.dataset), "seconds": round(seconds, 2),
             "samples_per_s": round(trainer.global_step * spec.batch_size / max(seconds, 1e-9), 2),
-            "final_loss": None if loss is None else float(loss), "mode": mode}
+            "final_loss": None if loss is None else float(loss), "mode": mode, "batch_per_process": setup.loader.batch_size}
 
 
 def _save_model(ctx: StageContext, model) -> None:
