@@ -198,8 +198,8 @@ class RayExecutor(Executor):
 
         if not ray.is_initialized():
             options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
-            if not os.environ.get("RAY_ADDRESS"):
-                options["num_cpus"] = usable_cpus()
+            if not os.environ.get("RAY_ADDRESS"):  # a Ray of this machine only, on its loopback address
+                options.update(num_cpus=usable_cpus(), _node_ip_address="127.0.0.1")
                 self._started_here = True
             try:
                 ray.init(**options)
@@ -213,14 +213,15 @@ class RayExecutor(Executor):
         if self._started_here and ray.is_initialized():
             ray.shutdown()
 
-    def check_store(self, stages_root: Path) -> None:
-        """Refuse the run unless every node's workers write into the store this process reads."""
+    def check_store(self, stages_root: Path, write: Callable[[str, str, str], tuple[str, str]] = _write_token) -> None:
+        """Refuse the run unless every node's workers write into the store this process reads
+        (``write`` runs on each node: it writes a token and says where)."""
         ray = _ray()
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
         token = uuid.uuid4().hex
         folder = stages_root.resolve() / CHECKS
-        write = ray.remote(num_cpus=0, max_retries=0)(_write_token)
+        write = ray.remote(num_cpus=0, max_retries=0)(write)
         nodes = [n for n in ray.nodes() if n.get("Alive")]
         refs = [write.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False)).remote(
             str(folder), f"{token}-{i}", token) for i, n in enumerate(nodes)]

@@ -32,7 +32,8 @@ from typing import Any, Callable, Sequence
 from vrkit.errors import VrkitError
 from vrkit.recipes import Recipe, Stage
 
-__all__ = ["run_ready_stages", "start_workers", "stop_workers", "thread_share", "compute_in_worker"]
+__all__ = ["run_ready_stages", "start_workers", "stop_workers", "thread_share", "compute_in_worker", "visible_gpus",
+           "worker_gpus"]
 
 #: ``submit(stage, dep_folders) -> Future`` of ``(folder, computed)``.
 Submit = Callable[[Stage, dict[str, Path]], Future]
@@ -98,14 +99,51 @@ def thread_share(parallel: int, cpus: int | None = None) -> int:
     return max(1, (usable_cpus() if cpus is None else cpus) // max(1, parallel))
 
 
+def visible_gpus() -> list[str]:
+    """The GPUs this process may use: ``CUDA_VISIBLE_DEVICES`` where set, else every CUDA device."""
+    listed = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if listed is not None:
+        return [d.strip() for d in listed.split(",") if d.strip() and d.strip() != "-1"]
+    try:
+        import torch
+
+        return [str(i) for i in range(torch.cuda.device_count())]
+    except Exception:  # noqa: BLE001 - no CUDA build, no driver: no GPUs
+        return []
+
+
+def worker_gpus(parallel: int, gpus: Sequence[str]) -> list[list[str]]:
+    """The GPUs each of ``parallel`` workers gets: an equal contiguous share when there are at least
+    as many GPUs as workers, else one GPU each, shared round-robin (several small trainings to a GPU).
+
+    >>> worker_gpus(2, ["0", "1", "2", "3"])
+    [['0', '1'], ['2', '3']]
+    >>> worker_gpus(3, ["0", "1"])
+    [['0'], ['1'], ['0']]
+    """
+    if not gpus:
+        return [[] for _ in range(parallel)]
+    if len(gpus) < parallel:
+        return [[gpus[i % len(gpus)]] for i in range(parallel)]
+    share = len(gpus) // parallel
+    return [list(gpus[i * share:(i + 1) * share]) for i in range(parallel)]
+
+
 def start_workers(parallel: int, context: str = "spawn"):
-    """A process pool of ``parallel`` workers for :func:`compute_in_worker`."""
+    """A process pool of ``parallel`` workers for :func:`compute_in_worker`; on a machine with GPUs
+    each worker sees only its own (``CUDA_VISIBLE_DEVICES``), so N trainings on N GPUs run at once."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
+    ctx = multiprocessing.get_context(context)
     threads = None if os.environ.get("OMP_NUM_THREADS") else thread_share(parallel)
-    return ProcessPoolExecutor(max_workers=parallel, mp_context=multiprocessing.get_context(context),
-                               initializer=_init_worker, initargs=(threads,))
+    shares = worker_gpus(parallel, visible_gpus())
+    devices = None
+    if any(shares):
+        devices = ctx.Queue()  # each worker takes one share as it starts (the pool never replaces a worker)
+        for share in shares:
+            devices.put(",".join(share))
+    return ProcessPoolExecutor(max_workers=parallel, mp_context=ctx, initializer=_init_worker, initargs=(threads, devices))
 
 
 def stop_workers(pool) -> None:
@@ -116,8 +154,10 @@ def stop_workers(pool) -> None:
         process.kill()
 
 
-def _init_worker(threads: int | None) -> None:
+def _init_worker(threads: int | None, devices=None) -> None:
     _die_with_parent()
+    if devices is not None:  # before anything initialises CUDA in this process
+        os.environ["CUDA_VISIBLE_DEVICES"] = devices.get()
     if threads is not None:
         import torch
 
