@@ -30,7 +30,7 @@ model:
   options: {backbone: efficientnet, backbone_size: b0, stride: 16, depth: [4.0, 45.0, 1.0], channels: 64, bev_channels: 64}
 
 train:
-  batch_size: 32               # per device
+  batch_size: 256              # the global batch: 32 per GPU on 8 GPUs (each DDP process loads batch_size / devices)
   lr: 1.0e-3
   max_steps: 25000             # about 30 epochs of 25,000 frames at 8 x 32 per step
   num_workers: 8

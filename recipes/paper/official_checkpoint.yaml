@@ -63,7 +63,7 @@ model:
   checkpoint: null               # required: --set model.checkpoint=PATH (a model525000.pt, or a CVT .ckpt)
 
 train:
-  batch_size: 4                  # per device, as the official code
+  batch_size: 4                  # the global batch: 4 per GPU on one GPU, as the official code (x devices for more)
   max_steps: 5000                # fine-tuning steps; 0 evaluates the checkpoint only
   num_workers: 8
 
