@@ -1,4 +1,8 @@
-"""The stage executor behind ``vrkit run``: runs a plan's stages in order, reusing finished ones.
+"""The runner behind ``vrkit run``: computes a plan's stages, reusing finished ones, then the report.
+
+Where each stage is computed (this process, ``--parallel`` workers, Ray tasks) is the executor's
+business (:mod:`vrkit.runner.executors`); what is computed, reused and reported is decided here,
+the same for every executor.
 
 Each stage's output is a folder ``<out>/stages/<kind>/<slug>-<key>/`` (see
 :mod:`vrkit.runner.store`) written atomically with a ``done.json`` marker last. A stage whose

@@ -269,6 +269,8 @@ class RayExecutor(Executor):
 
     def compute(self, stages: Sequence[Stage], run: RunState) -> None:
         ray = _ray()
+        if not stages:  # all reused: no cluster to join
+            return
         if int(run.recipe.trainer.get("num_nodes", 1) or 1) > 1:
             raise ConfigError("trainer.num_nodes > 1 with --executor ray: Ray places each training on one node; "
                               "use trainer.devices for the GPUs of a node, or launch the run with torchrun/srun",
