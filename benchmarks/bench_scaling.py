@@ -451,8 +451,8 @@ def _l3_mb() -> float | None:
 
 
 def fmt_unit(seconds: float, unit: str) -> str:
-    """Time per unit, in ms below 10 s."""
-    return f"{seconds * 1e3:.3g} ms/{unit}" if seconds < 10 else f"{seconds:.3g} s/{unit}"
+    """Time per unit, in ms below 1 s."""
+    return f"{seconds * 1e3:.3g} ms/{unit}" if seconds < 1 else f"{seconds:.3g} s/{unit}"
 
 
 def fmt_s(s: float) -> str:
