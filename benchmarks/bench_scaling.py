@@ -420,9 +420,12 @@ def verdict(stage: str, ws: list[float], ts: list[float], mem: list[float | None
     if any(e < 0 for e in local):
         return (f"time fell while the work grew (local exponents {steps}): the machine's noise is larger than "
                 "the work's cost here; rerun on an idle machine")
+    if local and max(local) > 1.15 and min(local) < 0.85:
+        return (f"irregular (local exponents {steps}): one step grows faster than linear and the other slower, "
+                "which a fixed cost or a cache effect alone does not give; most likely noise: rerun on an idle machine or with --rounds 2")
     if abs(k - 1) <= 0.1 and all(abs(e - 1) <= 0.15 for e in local):
         return f"linear (local exponents {steps})"
-    if k < 0.9 or (local and local[0] < 0.85):
+    if (k < 0.9 or (local and local[0] < 0.85)) and fixed > 0:
         share = fixed / ts[0] if fixed > 0 else 0.0
         return (f"sublinear (local exponents {steps}): a fixed cost of {fixed:.3g} s ({share:.0%} of the 1x time) is shared "
                 f"by more work as it grows; what this stage does once: {WHY_FIXED[stage]}")
