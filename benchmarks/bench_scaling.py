@@ -532,7 +532,7 @@ def vrkit_cmd() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-c", "import sys; from vrkit.cli.main import main; sys.exit(main())"]
 
 
-def processes_rows(base: Config, tmp: Path, ddp_steps: int, timeout: float, do_ddp: bool, do_ray: bool) -> None:
+def processes_rows(base: Config, tmp: Path, ddp_steps: int, timeout: float, do_ddp: bool, do_ray: bool, rounds: int = 1) -> None:
     print("\n== axis: processes (1, 2): the same work in one and in two processes; baseline: 1 process, "
           "run by this benchmark on this machine")
     store = tmp / "proc-stages"
@@ -557,62 +557,75 @@ def processes_rows(base: Config, tmp: Path, ddp_steps: int, timeout: float, do_d
     elif (why := ddp_available()) is not None:
         print(f"  DDP: {why}")
     elif prepare(tmp / "proc-prep", ["prepare/source/train"]):
-        rows = {}
-        for seed, n in enumerate((1, 2), start=1):
-            run_dir = tmp / f"ddp-{n}"
-            extra = [f"outputs.dir={run_dir}", f"seeds=[{seed}]", "trainer.accelerator=cpu", f"trainer.devices={n}",
-                     "trainer.strategy=ddp"]
-            code, wall, peak, tail = run_child(cmd(extra, "--only", "train/source"), timeout)
-            if code != 0:
-                state = "timed out" if code is None else f"exit {code}"
-                print(f"  DDP {n} process(es): failed ({state}): {tail.splitlines()[-1] if tail else ''}")
-                continue
-            seconds = _train_seconds(store, common + extra)
-            if seconds is None:
-                print(f"  DDP {n} process(es): the run finished but left no train/source stage in {store}")
-                continue
-            rows[n] = (wall, seconds, peak)
-        if 1 in rows:
-            w1, s1, _ = rows[1]
-            for n, (wall, seconds, peak) in rows.items():
-                per_step = seconds / ddp_steps if seconds else float("nan")
-                print(f"  DDP {n} process(es), global batch {max(base.batch, 4)}: train stage {seconds:.2f} s = "
-                      f"{per_step * 1e3:.0f} ms/step; command {wall:.1f} s; peak {peak:.0f} MB (process tree)  "
-                      f"speed-up {s1 / seconds:.2f}x (ideal {n}x), efficiency {s1 / seconds / n:.0%}")
-            if 2 in rows:
-                k = math.log(rows[2][1] / s1) / math.log(2)
+        rows: dict[int, list[tuple[float, float, float]]] = {1: [], 2: []}
+        seed = 1
+        for r in range(rounds):  # the settings take turns, in alternating order, so a busy machine slows both alike
+            for n in ((1, 2) if r % 2 == 0 else (2, 1)):
+                run_dir = tmp / f"ddp-{seed}"
+                extra = [f"outputs.dir={run_dir}", f"seeds=[{seed}]", "trainer.accelerator=cpu", f"trainer.devices={n}",
+                         "trainer.strategy=ddp"]
+                seed += 1
+                code, wall, peak, tail = run_child(cmd(extra, "--only", "train/source"), timeout)
+                if code != 0:
+                    state = "timed out" if code is None else f"exit {code}"
+                    print(f"  DDP {n} process(es): failed ({state}): {tail.splitlines()[-1] if tail else ''}")
+                    continue
+                seconds = _train_seconds(store, common + extra)
+                if seconds is None:
+                    print(f"  DDP {n} process(es): the run finished but left no train/source stage in {store}")
+                    continue
+                rows[n].append((wall, seconds, peak))
+        if rows[1]:
+            s1 = statistics.median(x[1] for x in rows[1])
+            for n, runs in rows.items():
+                if not runs:
+                    continue
+                seconds, wall, peak = (statistics.median(x[1] for x in runs), statistics.median(x[0] for x in runs),
+                                       max(x[2] for x in runs))
+                spread = f" [{min(x[1] for x in runs):.2f}-{max(x[1] for x in runs):.2f}]" if len(runs) > 1 else ""
+                print(f"  DDP {n} process(es), global batch {max(base.batch, 4)}: train stage {seconds:.2f} s{spread} = "
+                      f"{seconds / ddp_steps * 1e3:.0f} ms/step; command {wall:.1f} s; peak {peak:.0f} MB (process tree)  "
+                      f"ratio to 1 process {seconds / s1:.2f} (speed-up {s1 / seconds:.2f}x, ideal {n}x)")
+            if rows[2]:
+                k = math.log(statistics.median(x[1] for x in rows[2]) / s1) / math.log(2)
                 print(f"    exponent of time vs processes {k:.2f} (ideal -1; 0: no gain); a step's time is the train stage's "
-                      "trainer.fit time over its steps, Lightning's set-up of the processes included")
+                      f"trainer.fit time over its steps, Lightning's set-up of the processes included; median of {rounds} run(s) each")
 
     if not do_ray:
         print("  Ray: skipped (--no-ray)")
     elif (why := ray_available()) is not None:
         print(f"  Ray: {why}")
     elif prepare(tmp / "ray-prep", ["prepare/*"]):
-        rows = {}
+        walls: dict[str, list[tuple[float, float]]] = {}
         runs = [(f"{name} executor, --parallel {n}", ["--executor", name, "--parallel", str(n)])
                 for n in (1, 2) for name in ("local", "ray")]
-        for seed, (label, flags) in enumerate(runs, start=10):
-            run_dir = tmp / f"ray-{seed}"
-            extra = [f"outputs.dir={run_dir}", f"seeds=[{seed}]", f"train.max_steps={ddp_steps}",
-                     "experiments=[{kind: source}, {kind: source_star}, {kind: oracle}]"]
-            env = {"RAY_ADDRESS": ""} if "ray" in flags else None  # a local Ray for the run, whatever the shell has
-            code, wall, peak, tail = run_child(cmd(extra, *flags), timeout, env=env)
-            if code != 0:
-                state = "timed out" if code is None else f"exit {code}"
-                print(f"  {label}: failed ({state}): {tail.splitlines()[-1] if tail else ''}")
-                continue
-            rows[label] = (wall, peak)
+        seed = 100
+        for r in range(rounds):
+            for label, flags in (runs if r % 2 == 0 else runs[::-1]):
+                run_dir = tmp / f"ray-{seed}"
+                extra = [f"outputs.dir={run_dir}", f"seeds=[{seed}]", f"train.max_steps={ddp_steps}",
+                         "experiments=[{kind: source}, {kind: source_star}, {kind: oracle}]"]
+                seed += 1
+                env = {"RAY_ADDRESS": ""} if "ray" in flags else None  # a local Ray for the run, whatever the shell has
+                code, wall, peak, tail = run_child(cmd(extra, *flags), timeout, env=env)
+                if code != 0:
+                    state = "timed out" if code is None else f"exit {code}"
+                    print(f"  {label}: failed ({state}): {tail.splitlines()[-1] if tail else ''}")
+                    continue
+                walls.setdefault(label, []).append((wall, peak))
+        med = {label: statistics.median(w for w, _ in v) for label, v in walls.items()}
         base_label = "local executor, --parallel 1"
-        if base_label in rows:
-            w1 = rows[base_label][0]
-            for label, (wall, peak) in rows.items():
-                same = rows.get(label.replace("ray", "local"))
-                vs = f", ray / local at the same --parallel {wall / same[0]:.2f}" if "ray" in label and same else ""
-                print(f"  {label:<30} 3 trainings of {ddp_steps} steps, 5 evaluations, the report: {wall:6.1f} s (the command), "
-                      f"peak {peak:5.0f} MB (process tree); ratio to local --parallel 1 {wall / w1:.2f}{vs}")
-            print("    the command's time includes its start-up (imports, plan, data adapters) and, for Ray, starting a "
-                  "local Ray (about 3 s) and checking the store from each node")
+        if base_label in med:
+            for label, _ in runs:
+                if label not in med:
+                    continue
+                same = med.get(label.replace("ray", "local"))
+                vs = f", ray / local at the same --parallel {med[label] / same:.2f}" if "ray" in label and same else ""
+                peak = max(p for _, p in walls[label])
+                print(f"  {label:<30} 3 trainings of {ddp_steps} steps, 5 evaluations, the report: {med[label]:6.1f} s (the command), "
+                      f"peak {peak:5.0f} MB (process tree); ratio to local --parallel 1 {med[label] / med[base_label]:.2f}{vs}")
+            print(f"    median of {rounds} run(s) each; the command's time includes its start-up (imports, plan, data adapters) "
+                  "and, for Ray, starting a local Ray and checking the store from each node")
 
 
 def _train_seconds(store: Path, overrides_: list[str]) -> float | None:
@@ -694,7 +707,7 @@ def main() -> None:
         print("| stage | axis | time at 1x | time per unit | exponent | fixed cost | peak MB above start | growth |")
         print("|---|---|---|---|---|---|---|---|")
         print("\n".join(SUMMARY))
-        processes_rows(base, tmp, args.ddp_steps, args.timeout, not args.no_ddp, not args.no_ray)
+        processes_rows(base, tmp, args.ddp_steps, args.timeout, not args.no_ddp, not args.no_ray, args.rounds)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     print(f"\nbench_scaling took {time.perf_counter() - start:.0f} s")
