@@ -30,7 +30,6 @@ import socket
 import subprocess
 import sys
 import tempfile
-import time
 import traceback
 from dataclasses import dataclass
 from datetime import timedelta
@@ -51,6 +50,8 @@ RESULT_FILE = "result.pkl"
 _JOB_KEY = "vrkit/job/{}"
 _ACK_KEY = "vrkit/ack/{}"
 STOP = b"stop"
+#: How long a follower waits for rank 0's next job at most (rank 0 may render and evaluate for long).
+FOLLOWER_WAIT = timedelta(days=30)
 #: How long rank 0 waits, at the end of a run, for the followers to read its stop.
 STOP_WAIT_S = 60.0
 #: Variables of torchrun's agent that make torch join the agent's store; a job must host its own.
@@ -121,37 +122,30 @@ def _connect(launch: Launch, master: bool):
 
 
 class Leader:
-    """Rank 0's side of the job channel; opened at its first job, told :meth:`stop` once at the end."""
+    """Rank 0's side of the job channel: it publishes each training job, and :meth:`stop` once at the end."""
 
     def __init__(self, launch: Launch):
         self.launch = launch
-        self._store = None
         self._next = 0
-
-    def _channel(self):
-        if self._store is None:
-            self._store = _connect(self.launch, master=True)
-        return self._store
+        # Opened now, not at the first training: the followers connect as they start, and would
+        # give up on a store that appears only after the prepare stages.
+        self._store = _connect(launch, master=True) if launch.size > 1 else None
 
     def publish(self, payload: bytes) -> None:
-        self._channel().set(_JOB_KEY.format(self._next), payload)
-        self._next += 1
+        if self._store is not None:
+            self._store.set(_JOB_KEY.format(self._next), payload)
+            self._next += 1
 
     def stop(self) -> None:
         """Tell the followers to exit, and wait (a while) until each has read it: the store they
-        read lives in this process, and goes when it exits."""
-        if self.launch.size <= 1:
+        read may live in this process, and goes when it exits."""
+        if self._store is None:
             return
-        store = self._channel()
-        store.set(_JOB_KEY.format(self._next), STOP)
-        deadline = time.monotonic() + STOP_WAIT_S
-        for rank in range(1, self.launch.size):
-            while time.monotonic() < deadline:
-                try:
-                    store.wait([_ACK_KEY.format(rank)], timedelta(seconds=1))
-                    break
-                except Exception:  # noqa: BLE001 - torch raises its own timeout error type
-                    continue
+        self._store.set(_JOB_KEY.format(self._next), STOP)
+        try:
+            self._store.wait([_ACK_KEY.format(rank) for rank in range(1, self.launch.size)], timedelta(seconds=STOP_WAIT_S))
+        except Exception:  # noqa: BLE001 - a follower that died first is its launcher's to report
+            pass
 
 
 #: The leader of this process's run, when a launcher started several (set by ``vrkit run``).
@@ -267,9 +261,9 @@ def main(argv: list[str] | None = None) -> int:
 # -- the other ranks of an outside launcher --------------------------------------------------
 
 
-def follow(launch: Launch, quiet: bool = False) -> int:
+def follow(launch: Launch) -> int:
     """Rank ``launch.rank`` > 0: run each job rank 0 publishes, until it says stop; the exit status."""
-    from torch.distributed import DistStoreError
+    from torch.distributed import DistError
 
     store = _connect(launch, master=False)
     n = 0
@@ -277,12 +271,13 @@ def follow(launch: Launch, quiet: bool = False) -> int:
         while True:
             key = _JOB_KEY.format(n)
             try:
-                store.wait([key], timedelta(seconds=30))
-            except DistStoreError as err:
-                if "timeout" in str(err).lower():  # rank 0 is still busy with stages that train in one process
-                    continue
-                print(f"vrkit: rank {launch.rank}: lost the connection to rank 0 at {launch.address}:{launch.port} "
-                      f"({' '.join(str(err).split())[:200]})", file=sys.stderr)
+                # Rank 0 may be busy for hours with stages that need no other rank. One long wait, not
+                # a loop of short ones: torch logs a line at every timeout. A rank 0 that dies closes
+                # the store's socket, which ends the wait at once (under torchrun the agent ends us).
+                store.wait([key], FOLLOWER_WAIT)
+            except DistError as err:
+                print(f"vrkit: rank {launch.rank}: lost rank 0's job channel at {launch.address}:{launch.port} "
+                      f"({' '.join(str(err).split())[:160]})", file=sys.stderr)
                 return 1
             payload = store.get(key)
             if payload == STOP:
