@@ -185,6 +185,7 @@ class RayExecutor(Executor):
     renders_ahead = False  # the prepare stages render on the nodes, in parallel across the cluster
 
     def __init__(self, parallel: int | None = None):
+        _ray()  # refused before the run writes anything, when Ray is not installed
         self.parallel = parallel
         self.slots = 1
         self._started_here = False
