@@ -83,6 +83,34 @@ def test_a_batch_the_processes_do_not_divide_is_refused_in_one_line(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+# -- who leads --------------------------------------------------------------------------------
+
+_LAUNCH_VARS = ("RANK", "LOCAL_RANK", "NODE_RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT", "TORCHELASTIC_RUN_ID",
+                "TORCHELASTIC_USE_AGENT_STORE", "GROUP_RANK", "SLURM_NTASKS", "SLURM_PROCID", "SLURM_JOB_NAME",
+                "SLURM_NODELIST", "SLURM_JOB_ID", "SLURM_LOCALID", "SLURM_NODEID", "SLURM_NTASKS_PER_NODE")
+
+
+@pytest.mark.parametrize("env, trainer, rank, size, agent", [
+    ({}, {"accelerator": "cpu", "devices": 2}, 0, 1, False),  # by hand, one node: vrkit starts the ranks itself
+    ({"TORCHELASTIC_RUN_ID": "x", "RANK": "3", "WORLD_SIZE": "8", "MASTER_ADDR": "head", "MASTER_PORT": "29400",
+      "TORCHELASTIC_USE_AGENT_STORE": "True"}, {}, 3, 8, True),
+    ({"SLURM_NTASKS": "4", "SLURM_NTASKS_PER_NODE": "2", "SLURM_PROCID": "2", "SLURM_JOB_NAME": "train",
+      "SLURM_NODELIST": "node[1-2]", "SLURM_JOB_ID": "1234"}, {}, 2, 4, False),
+    ({"NODE_RANK": "1", "MASTER_ADDR": "head"}, {"devices": 4, "num_nodes": 2}, 1, 2, False),  # Lightning's per-node launch
+    ({}, {"devices": 4, "num_nodes": 2}, 0, 2, False),  # ... whose node 0 leads
+])
+def test_current_launch_reads_the_launchers_variables(monkeypatch, env, trainer, rank, size, agent):
+    from vrkit.runner.ddp import current_launch
+
+    for name in _LAUNCH_VARS:
+        monkeypatch.delenv(name, raising=False)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    launch = current_launch(trainer)
+    assert (launch.rank, launch.size, launch.agent_store) == (rank, size, agent)
+    assert launch.external == bool(env or trainer.get("num_nodes", 1) > 1)
+
+
 # -- Lightning DDP inside a stage ------------------------------------------------------------
 
 

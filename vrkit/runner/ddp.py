@@ -36,7 +36,7 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any, Mapping
 
-from vrkit.errors import VrkitError
+from vrkit.errors import ConfigError, VrkitError
 from vrkit.recipes import Recipe, Stage
 from vrkit.training.distributed import processes
 
@@ -97,17 +97,21 @@ def current_launch(trainer: Mapping[str, Any] | None = None) -> Launch:
         return Launch(int(env.get("RANK", 0)), True, int(env.get("WORLD_SIZE", 1)), env.get("MASTER_ADDR", "127.0.0.1"),
                       int(env.get("MASTER_PORT", 29500)), env.get(_AGENT_STORE_ENV) == str(True))
     if SLURMEnvironment.detect() and int(env.get("SLURM_NTASKS", 1)) > 1:
-        slurm = SLURMEnvironment()
+        try:
+            slurm = SLURMEnvironment()
+        except RuntimeError as err:  # Lightning's own check of the srun options, said in one line
+            raise ConfigError(f"SLURM: {' '.join(str(err).split())}") from None
         return Launch(int(env["SLURM_PROCID"]), True, int(env["SLURM_NTASKS"]), slurm.main_address, slurm.main_port)
-    if "LOCAL_RANK" in env or int(env.get("NODE_RANK", 0) or 0) > 0:
-        # By hand: LOCAL_RANK and WORLD_SIZE on every process, or NODE_RANK on each node's one process
-        # (which lets Lightning start that node's others).
+    nodes = int((trainer or {}).get("num_nodes", 1) or 1)
+    if "LOCAL_RANK" in env or int(env.get("NODE_RANK", 0) or 0) > 0 or nodes > 1:
+        # By hand: LOCAL_RANK and WORLD_SIZE on every process, or NODE_RANK (and MASTER_ADDR) on each
+        # node's one process, which lets Lightning start that node's others; node 0 leads.
         devices = processes({**(trainer or {}), "num_nodes": 1})
         node, local = int(env.get("NODE_RANK", 0) or 0), env.get("LOCAL_RANK")
         if local is not None:
             rank, size = node * devices + int(local), int(env.get("WORLD_SIZE", 1))
         else:
-            rank, size = node, int((trainer or {}).get("num_nodes", 1) or 1)
+            rank, size = node, nodes
         return Launch(int(env.get("RANK", rank)), True, size, env.get("MASTER_ADDR", "127.0.0.1"),
                       int(env.get("MASTER_PORT", 29500)))
     return Launch()
