@@ -7,11 +7,14 @@ arrays under :func:`vrkit.cache.cache_root` and reads them back after that.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
+import signal
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, Iterator, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -253,6 +256,37 @@ def _render_scene(job: _SceneJob) -> int:
     return len(items)
 
 
+@contextlib.contextmanager
+def _sigint_blocked() -> Iterator[None]:
+    """SIGINT held back from this thread for the block, and from every process started in it.
+
+    A Ctrl-C in the terminal goes to every process of the run; a render worker that received it
+    printed a 20-line ``KeyboardInterrupt`` traceback above ``vrkit: interrupted``. Started with
+    SIGINT blocked (the mask survives the spawn's exec), workers never receive it; this process
+    receives one that came meanwhile as soon as the block ends."""
+    mask = getattr(signal, "pthread_sigmask", None)
+    if mask is None or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    mask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        mask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def _as_completed(futures) -> Iterator:
+    """``concurrent.futures.as_completed``, waking twice a second: a Ctrl-C that the kernel handed
+    to another of this process's threads is only acted on when the main thread wakes, which
+    ``as_completed`` alone does when the next scene is finished, perhaps minutes later."""
+    from concurrent.futures import FIRST_COMPLETED, wait
+
+    pending = set(futures)
+    while pending:
+        finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+        yield from finished
+
+
 def _worker_init() -> None:
     # One torch thread per worker: the workers already fill the cores, and the renderer's torch
     # work (camera rays) is tiny.
@@ -311,21 +345,30 @@ def render_ahead(sets: Sequence[RenderedFrames], workers: int = 1, progress: Cal
                 progress(done, total)
         return RenderedAhead(done, len(todo), 1)
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import ProcessPoolExecutor
 
     failed: list[_SceneJob] = []
     processes = min(workers, len(todo))
     with ProcessPoolExecutor(max_workers=processes, mp_context=multiprocessing.get_context("spawn"),
                              initializer=_worker_init) as pool:
-        futures = {pool.submit(_render_scene, job): job for job in todo}
-        for future in as_completed(futures):
-            try:
-                done += future.result()
-            except Exception:  # noqa: BLE001 - rendered again here, where its error (if any) is raised as it is
-                failed.append(futures[future])
-                continue
-            if progress:
-                progress(done, total)
+        try:
+            with _sigint_blocked():  # the pool spawns its workers while submitting
+                futures = {pool.submit(_render_scene, job): job for job in todo}
+            for future in _as_completed(futures):
+                try:
+                    done += future.result()
+                except Exception:  # noqa: BLE001 - rendered again here, where its error (if any) is raised as it is
+                    failed.append(futures[future])
+                    continue
+                if progress:
+                    progress(done, total)
+        except KeyboardInterrupt:
+            # The workers never see Ctrl-C (see _sigint_blocked): end them here, mid-frame. Each
+            # frame is written atomically, so what they leave is whole frames and temporary files.
+            for process in list((getattr(pool, "_processes", None) or {}).values()):
+                process.kill()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
     if failed:
         import warnings
 
