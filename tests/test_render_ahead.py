@@ -1,8 +1,10 @@
 """Rendering ahead of the prepare stages: each scene loaded once for every rig, optionally in worker processes."""
 
+import os
 import warnings
 
 import numpy as np
+import pytest
 
 from vrkit.render.frames import SceneLoader, render_ahead
 from vrkit_procedural import ProceduralWorld
@@ -107,3 +109,106 @@ def test_a_bad_vrkit_jobs_is_refused_before_the_run_folder_exists(tmp_path, monk
     with pytest.raises(ConfigError, match="VRKIT_JOBS='two'"):
         execute(build_plan(recipe), recipe, out, quiet=True)
     assert not out.exists()
+
+
+def _clean(frames):
+    return [frames.arrays(k) for k in range(len(frames))]
+
+
+def _same(a, b) -> bool:
+    return a.keys() == b.keys() and all(np.array_equal(a[n], b[n]) for n in a)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "zeroed", "not a zip", "empty"])
+def test_a_damaged_cached_frame_is_named_in_one_line_and_rendered_again(tmp_path, monkeypatch, capsys, damage):
+    world = _world(tmp_path, monkeypatch)
+    frames = world.frames("train", world.source_rig())
+    clean = _clean(frames)
+    path = frames.cache_path(1)
+    data = path.read_bytes()
+    path.write_bytes({"truncated": data[: len(data) // 2], "zeroed": data[:100] + bytes(len(data) - 200) + data[-100:],
+                      "not a zip": b"garbage " * 40, "empty": b""}[damage])
+    capsys.readouterr()
+    again = _clean(frames)
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"vrkit: warning: render cache file {path} is damaged (")
+    assert lines[0].endswith("rendering that frame again")
+    assert all(_same(a, b) for a, b in zip(again, clean))
+    with np.load(path) as rewritten:  # rewritten whole
+        assert _same(dict(rewritten), clean[1])
+    _clean(frames)
+    assert capsys.readouterr().err == ""  # and read from the cache after that
+
+
+def test_a_run_reading_a_damaged_frame_prepares_what_a_clean_run_prepares(tmp_path, monkeypatch, capsys):
+    import torch
+
+    from vrkit.recipes import build_plan, load_recipe
+    from vrkit.runner import execute, stage_folders
+
+    monkeypatch.setenv("VRKIT_CACHE", str(tmp_path / "cache"))
+    recipe_file = tmp_path / "r.yaml"
+    recipe_file.write_text(RECIPE)
+    recipe = load_recipe(recipe_file)
+    plan = build_plan(recipe).select(["prepare/*"])
+    execute(plan, recipe, tmp_path / "clean", quiet=True)
+    cached = sorted((tmp_path / "cache" / "procedural" / "frames").rglob("*.npz"))
+    cached[0].write_bytes(cached[0].read_bytes()[:-300])
+    capsys.readouterr()
+    execute(plan, recipe, tmp_path / "damaged", quiet=True)
+    assert f"render cache file {cached[0]} is damaged" in capsys.readouterr().err
+    for (stage, a), b in zip(stage_folders(plan, tmp_path / "clean").items(), stage_folders(plan, tmp_path / "damaged").values()):
+        if stage.startswith("prepare/"):
+            x, y = (torch.load(f / "frames.pt", weights_only=True) for f in (a, b))
+            assert x.keys() == y.keys() and all(torch.equal(x[k], y[k]) for k in x if isinstance(x[k], torch.Tensor))
+
+
+RECIPE = """\
+name: r
+data:
+  adapter: procedural
+  options: {scenes: {train: 1, test: 1}, frames_per_scene: 2, blocks: 1, moving_vehicles: 2, pedestrians: 1, lidar: false}
+rigs:
+  source: {preset: nuscenes_front, resize: [48, 32]}
+grid: {x: [0.0, 16.0], y: [-8.0, 8.0], resolution: 1.0, classes: {vehicle: ["vehicle.*"]}}
+model: {name: lss}
+experiments: [{kind: source}]
+"""
+
+
+def test_a_scene_another_run_is_rendering_is_waited_for_and_not_rendered_twice(tmp_path, monkeypatch, capsys):
+    import threading
+    import time
+
+    from vrkit.cache import file_lock
+    from vrkit.render.frames import _render_entry, _scene_jobs
+
+    world = _world(tmp_path, monkeypatch)
+    frames = world.scene_frames(world.scene_specs("test")[0], world.source_rig())
+    [(_, items, lock)] = _scene_jobs([frames])
+    held, release = threading.Event(), threading.Event()
+
+    def other_run():  # holds the scene's lock while it renders the frames
+        with file_lock(lock):
+            held.set()
+            release.wait(20)
+            for entry, settings, path in items:
+                _render_entry(frames.loader, entry, settings, path)
+
+    other = threading.Thread(target=other_run)
+    other.start()
+    assert held.wait(20)
+    result = {}
+    this = threading.Thread(target=lambda: result.update(done=render_ahead([frames], workers=1)))
+    this.start()
+    err, deadline = "", time.monotonic() + 20
+    while "being rendered by another run" not in err and time.monotonic() < deadline:
+        time.sleep(0.05)
+        err += capsys.readouterr().err
+    release.set()
+    other.join(20)
+    this.join(20)
+    [line] = err.splitlines()
+    assert f"(pid {os.getpid()})" in line and str(lock) in line
+    assert result["done"] == (0, 1, 1)  # this run waited, then found every frame rendered
+    assert not frames.missing()

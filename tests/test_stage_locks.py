@@ -12,14 +12,14 @@ import pytest
 
 from vrkit.runner import execute, stage_folders
 from vrkit.runner import stages as stage_mod
-from vrkit.runner import store as store_mod
+from vrkit import cache as cache_mod
 from vrkit.runner.store import DONE, LOCKS, StageStore
 
 from test_runner import RECIPE, load
 
 # Forked workers inherit the test's state (the in-memory plugin registry, a patched stage) and
 # start in milliseconds; file locks need fcntl.
-pytestmark = pytest.mark.skipif(store_mod.fcntl is None or "fork" not in multiprocessing.get_all_start_methods(),
+pytestmark = pytest.mark.skipif(cache_mod.fcntl is None or "fork" not in multiprocessing.get_all_start_methods(),
                                 reason="needs fcntl and fork (POSIX)")
 FORK = multiprocessing.get_context("fork") if "fork" in multiprocessing.get_all_start_methods() else None
 
@@ -105,7 +105,7 @@ def test_a_failed_stage_releases_the_lock_and_keeps_nothing(tmp_path):
 
 
 def test_without_fcntl_runs_do_not_wait(tmp_path, monkeypatch):
-    monkeypatch.setattr(store_mod, "fcntl", None)
+    monkeypatch.setattr(cache_mod, "fcntl", None)
     store = StageStore(tmp_path / "stages")
     with store.lock("k1") as waited, store.lock("k1") as again:
         assert waited is False and again is False

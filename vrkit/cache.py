@@ -1,7 +1,8 @@
 """Content-addressed caching and atomic writes, shared by renders, stage outputs and reports.
 
 Nothing vrkit writes is ever half-written: every file goes to a temporary sibling first and is
-moved into place with ``os.replace``, which is atomic on POSIX and Windows.
+moved into place with ``os.replace``, which is atomic on POSIX and Windows. Work that two runs
+could do at once (a stage, a scene's frames) is done under :func:`file_lock`.
 """
 
 from __future__ import annotations
@@ -12,11 +13,16 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
-__all__ = ["cache_root", "stable_hash", "atomic_path", "atomic_write_bytes", "atomic_write_text"]
+try:
+    import fcntl
+except ImportError:  # not POSIX: no locks (see file_lock)
+    fcntl = None  # type: ignore[assignment]
+
+__all__ = ["cache_root", "stable_hash", "atomic_path", "atomic_write_bytes", "atomic_write_text", "file_lock"]
 
 #: Environment variable overriding where caches live (shared storage on a cluster, say).
 CACHE_ENV = "VRKIT_CACHE"
@@ -114,3 +120,42 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_text(text)
     return Path(path)
+
+
+@contextlib.contextmanager
+def file_lock(path: str | os.PathLike, waiting: Callable[[str], None] | None = None) -> Iterator[bool]:
+    """Hold an exclusive ``fcntl.flock`` on ``path`` (created if missing) for the ``with`` block.
+
+    Yields whether another holder had it first; then ``waiting(holder_pid)`` was called once
+    before this one waited. The operating system releases the lock when its holder exits or is
+    killed, so a dead run never blocks a live one. The file is kept, holding the holder's pid:
+    removing it while a waiter has it open would let a third process lock a new file of the same
+    name at the same time. Without ``fcntl`` (Windows), or where the file system refuses locks
+    (some network mounts), it yields False at once and nothing is locked.
+
+    Raises:
+        OSError: the lock file cannot be created (as ``os.open`` raises it).
+    """
+    if fcntl is None:
+        yield False
+        return
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        locked, waited = True, False
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            waited = True
+            if waiting is not None:
+                waiting(os.pread(fd, 32, 0).decode(errors="replace").strip() or "?")
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError:
+            locked = False
+        if locked:  # for the line a waiting process logs
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield waited
+    finally:
+        os.close(fd)  # releases the lock

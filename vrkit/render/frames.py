@@ -2,7 +2,9 @@
 
 Shared by every renderable adapter (``procedural``, ``usd``): an adapter says which scenes and
 times make a split, and :class:`RenderedFrames` renders each frame on first read, stores its
-arrays under :func:`vrkit.cache.cache_root` and reads them back after that.
+arrays under :func:`vrkit.cache.cache_root` and reads them back after that. A cached frame that
+fails to read (truncated, zeroed, overwritten: an ``.npz`` checks each array's CRC-32) is named in
+one warning line and rendered again.
 """
 
 from __future__ import annotations
@@ -11,15 +13,17 @@ import contextlib
 import io
 import os
 import signal
+import sys
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Iterator, NamedTuple, Sequence
 
 import numpy as np
 import torch
 
-from vrkit.cache import atomic_write_bytes, cache_root, stable_hash
+from vrkit.cache import atomic_write_bytes, cache_root, file_lock, stable_hash
 from vrkit.data.boxes import Boxes3D
 from vrkit.data.frame import Frame
 from vrkit.render.lidar import Lidar, sparse_depth
@@ -28,6 +32,9 @@ from vrkit.render.usd import StageContents, boxes_at
 
 __all__ = ["RENDER_VERSION", "FrameSettings", "FrameEntry", "RenderedFrames", "render_arrays", "frame_from_arrays", "SceneLoader",
            "render_ahead"]
+
+#: Lock files of scenes being rendered, one per scene, in each namespace's cache folder.
+LOCKS = ".locks"
 
 #: Bump when rendering changes what a cached frame contains.
 RENDER_VERSION = "render-2"
@@ -201,14 +208,12 @@ class RenderedFrames(Sequence[Frame]):
         return cache_root() / self.namespace / "frames" / key[:2] / f"{key}.npz"
 
     def arrays(self, k: int) -> dict[str, np.ndarray]:
-        """The cached arrays of frame ``k`` (rendered now if missing)."""
+        """The cached arrays of frame ``k`` (rendered now if missing, or again if damaged)."""
         path = self.cache_path(k)
         if self.settings.cache and path.is_file():
-            try:
-                with np.load(path, allow_pickle=False) as data:
-                    return {name: data[name] for name in data.files}
-            except (OSError, ValueError):
-                pass  # a damaged cache entry is rendered again
+            cached = read_cached(path)
+            if cached is not None:
+                return cached
         return _render_entry(self.loader, self.entries[k], self.settings, path if self.settings.cache else None)
 
     def __getitem__(self, k):  # type: ignore[override]
@@ -233,6 +238,39 @@ class RenderedFrames(Sequence[Frame]):
         return [k for k in range(len(self)) if not (self.settings.cache and self.cache_path(k).is_file())]
 
 
+#: Arrays every cached frame holds (``lidar_*`` only where lidar is on).
+CACHED_ARRAYS = ("rgb", "depth", "semantic", "instance", "ego_pose", "box_center", "box_size", "box_rotation",
+                 "box_category", "box_instance", "box_visibility", "time")
+
+
+def read_cached(path, warn: Callable[[str], None] | None = None) -> dict[str, np.ndarray] | None:
+    """The arrays of the cached frame at ``path``, or None (after one warning line) when it is damaged.
+
+    A cached frame is an ``.npz``: a zip whose members each carry their size and CRC-32, which
+    reading checks, so a truncated, zeroed or overwritten file fails to read instead of serving
+    wrong pixels. The damaged file is removed, for the caller to render the frame again."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {name: data[name] for name in data.files}
+        missing = [name for name in CACHED_ARRAYS if name not in arrays]
+        if missing:
+            raise ValueError(f"it lacks {', '.join(missing)}")
+        return arrays
+    except FileNotFoundError:  # another run replaced it meanwhile: render it, as if never cached
+        return None
+    except Exception as err:  # noqa: BLE001 - whatever numpy or zipfile make of a damaged file
+        reason = " ".join(str(err).split()) or type(err).__name__
+        (warn or _warn)(f"vrkit: warning: render cache file {path} is damaged ({type(err).__name__}: {reason}); "
+                        "rendering that frame again")
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+        return None
+
+
+def _warn(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
 def _render_entry(loader: SceneLoader, e: FrameEntry, settings: FrameSettings, path) -> dict[str, np.ndarray]:
     """Render one frame; store its arrays at ``path`` (None: not cached)."""
     contents, renderer = loader(e.scene, settings.shadows)
@@ -245,15 +283,31 @@ def _render_entry(loader: SceneLoader, e: FrameEntry, settings: FrameSettings, p
     return arrays
 
 
-#: One scene's uncached frames, across every frame set that shows it: ``(loader, [(entry, settings, path)])``.
-_SceneJob = tuple[SceneLoader, list[tuple[FrameEntry, FrameSettings, Any]]]
+#: One scene's uncached frames, across every frame set that shows it:
+#: ``(loader, [(entry, settings, path)], lock file)``.
+_SceneJob = tuple[SceneLoader, list[tuple[FrameEntry, FrameSettings, Any]], Path]
 
 
 def _render_scene(job: _SceneJob) -> int:
-    loader, items = job
-    for entry, settings, path in items:
-        _render_entry(loader, entry, settings, path)
-    return len(items)
+    """Render a scene's frames under its lock; return how many this process rendered.
+
+    Two runs that need the same uncached scene (two terminals, two recipes sharing the cache)
+    would both render it: the second waits for the first and then renders only what is still
+    missing, usually nothing."""
+    loader, items, lock = job
+    scene = items[0][0].token.rsplit("/", 1)[0] or "a scene"
+
+    def waiting(holder: str) -> None:
+        _warn(f"vrkit: {scene} is being rendered by another run (pid {holder}); waiting for it, to reuse its "
+              f"frames (lock {lock})")
+
+    rendered = 0
+    with file_lock(lock, waiting):
+        for entry, settings, path in items:
+            if not Path(path).is_file():
+                _render_entry(loader, entry, settings, path)
+                rendered += 1
+    return rendered
 
 
 @contextlib.contextmanager
@@ -301,6 +355,23 @@ class RenderedAhead(NamedTuple):
     processes: int
 
 
+def _scene_jobs(sets: Sequence[RenderedFrames]) -> list[_SceneJob]:
+    """The uncached frames of ``sets`` (caching on), one job per scene, the longest first
+    (the pool's tail is short)."""
+    jobs: dict[tuple, _SceneJob] = {}
+    for frames in sets:
+        if not frames.settings.cache:
+            continue
+        for k in frames.missing():
+            e = frames.entries[k]
+            path = frames.cache_path(k)
+            scene = stable_hash(e.scene)
+            key = (id(frames.loader), scene, frames.settings.shadows)
+            lock = path.parents[2] / LOCKS / f"{scene}-{'shadows' if frames.settings.shadows else 'flat'}"
+            jobs.setdefault(key, (frames.loader, [], lock))[1].append((e, frames.settings, path))
+    return sorted(jobs.values(), key=lambda job: -len(job[1]))
+
+
 def render_ahead(sets: Sequence[RenderedFrames], workers: int = 1, progress: Callable[[int, int], None] | None = None) -> RenderedAhead:
     """Render into the cache every frame of ``sets`` that is not there yet, scene by scene.
 
@@ -316,23 +387,20 @@ def render_ahead(sets: Sequence[RenderedFrames], workers: int = 1, progress: Cal
         workers: processes; 1 renders in this one.
         progress: called with ``(frames done, frames to do)`` after each scene.
 
+    Each scene renders under a lock (:func:`vrkit.cache.file_lock`, one file per scene under
+    ``<cache>/<namespace>/.locks/``), as stages do: a second run that needs the same scene
+    waits, then renders only the frames still missing.
+
     Returns:
         ``(frames rendered, scenes loaded, processes)``: 1 process where there was at most one
-        scene, or the scenes' loader cannot be sent to another process.
+        scene, or the scenes' loader cannot be sent to another process. Frames another run
+        rendered meanwhile are not counted.
     """
     import pickle
 
-    jobs: dict[tuple, _SceneJob] = {}
-    for frames in sets:
-        if not frames.settings.cache:
-            continue
-        for k in frames.missing():
-            e = frames.entries[k]
-            key = (id(frames.loader), stable_hash(e.scene), frames.settings.shadows)
-            jobs.setdefault(key, (frames.loader, []))[1].append((e, frames.settings, frames.cache_path(k)))
-    todo = sorted(jobs.values(), key=lambda job: -len(job[1]))  # the longest scenes first: the pool's tail is short
-    total = sum(len(items) for _, items in todo)
-    done = 0
+    todo = _scene_jobs(sets)
+    total = sum(len(job[1]) for job in todo)
+    done = rendered = 0
     if workers > 1 and len(todo) > 1:
         try:
             pickle.dumps(todo[0])
@@ -340,10 +408,11 @@ def render_ahead(sets: Sequence[RenderedFrames], workers: int = 1, progress: Cal
             workers = 1
     if workers <= 1 or len(todo) <= 1:
         for job in todo:
-            done += _render_scene(job)
+            rendered += _render_scene(job)
+            done += len(job[1])
             if progress:
                 progress(done, total)
-        return RenderedAhead(done, len(todo), 1)
+        return RenderedAhead(rendered, len(todo), 1)
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -356,7 +425,8 @@ def render_ahead(sets: Sequence[RenderedFrames], workers: int = 1, progress: Cal
                 futures = {pool.submit(_render_scene, job): job for job in todo}
             for future in _as_completed(futures):
                 try:
-                    done += future.result()
+                    rendered += future.result()
+                    done += len(futures[future][1])
                 except Exception:  # noqa: BLE001 - rendered again here, where its error (if any) is raised as it is
                     failed.append(futures[future])
                     continue
@@ -374,7 +444,8 @@ def render_ahead(sets: Sequence[RenderedFrames], workers: int = 1, progress: Cal
 
         warnings.warn(f"{len(failed)} of {len(todo)} scene(s) failed in a render worker; rendering them in this process", RuntimeWarning, stacklevel=2)
     for job in failed:
-        done += _render_scene(job)
+        rendered += _render_scene(job)
+        done += len(job[1])
         if progress:
             progress(done, total)
-    return RenderedAhead(done, len(todo), processes)
+    return RenderedAhead(rendered, len(todo), processes)

@@ -40,12 +40,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-try:
-    import fcntl
-except ImportError:  # not POSIX: no stage locks (see the module docstring)
-    fcntl = None  # type: ignore[assignment]
-
-from vrkit.cache import atomic_write_text, file_sha256
+from vrkit.cache import atomic_write_text, file_lock, file_sha256
 from vrkit.errors import VrkitError
 
 __all__ = ["StageStore", "OutputError", "DONE", "slug"]
@@ -193,35 +188,21 @@ class StageStore:
 
     @contextlib.contextmanager
     def lock(self, key: str, stage_id: str = "") -> Iterator[bool]:
-        """Hold the lock of the stage ``key`` for the ``with`` block; yields whether another run
-        held it first (this one waited, logging one line). Without ``fcntl``, yields False at once."""
-        if fcntl is None:
-            yield False
-            return
+        """Hold the lock of the stage ``key`` for the ``with`` block (:func:`vrkit.cache.file_lock`);
+        yields whether another run held it first (this one waited, logging one line)."""
         path = self.root / LOCKS / key
+
+        def waiting(holder: str) -> None:
+            self._warn(f"vrkit: stage {stage_id or key} is being computed by another run (pid {holder}); "
+                       f"waiting for it, to reuse its result (lock {path})")
+
+        held = contextlib.ExitStack()
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            waited = held.enter_context(file_lock(path, waiting))
         except OSError as err:
             raise os_error(err, path.parent) from None
-        try:
-            locked, waited = True, False
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                waited = True
-                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
-                self._warn(f"vrkit: stage {stage_id or key} is being computed by another run (pid {holder}); "
-                           f"waiting for it, to reuse its result (lock {path})")
-                fcntl.flock(fd, fcntl.LOCK_EX)
-            except OSError:  # a file system without locks (some network mounts): run unlocked
-                locked = False
-            if locked:  # for the line a waiting run logs
-                os.ftruncate(fd, 0)
-                os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        with held:
             yield waited
-        finally:
-            os.close(fd)  # releases the lock
 
     def run(self, kind: str, stage_id: str, key: str, body: Callable[[Path], dict[str, Any]]) -> tuple[Path, bool]:
         """The stage's finished folder, computed once however many runs ask for it at the same time.
