@@ -87,6 +87,8 @@ def test_a_model_whose_first_batch_is_not_finite_is_named():
     model = ConstantModel(GRID, value=float("nan"))
     with pytest.raises(PluginFailure, match="BEV model ConstantModel returned NaN or infinite logits on its first batch"):
         check_logits(torch.full((2, *GRID.shape), float("nan")), model, 2)
+    with pytest.raises(PluginFailure, match="^bev_models plugin 'const' from acme-vr returned NaN or infinite logits"):
+        check_logits(torch.full((2, *GRID.shape), float("nan")), model, 2, "bev_models plugin 'const' from acme-vr")
     with pytest.raises(PluginFailure, match=r"returned logits of shape \[1, "):
         check_logits(torch.zeros(1, *GRID.shape), model, 2)
 

@@ -361,8 +361,9 @@ def test_a_model_with_the_wrong_output_shape_is_stopped_at_its_first_batch(tmp_p
     code, err = _cli(tmp_path, monkeypatch, capsys, "bev_models", TransposedModel,
                      ["model.name=odd", "experiments=[{kind: source}]"])
     assert code == 2 and len(err) == 1
-    assert err[0].startswith("vrkit: error: stage train/source: BEV model TransposedModel returned logits of shape [2, 1, 12, 16] "
-                             "for a batch of 2; expected [B, C, X, Y] = [2, 1, 16, 12]")
+    # The model as the recipe's registry knows it, not its class.
+    assert err[0].startswith("vrkit: error: stage train/source: bev_models plugin 'odd' returned logits of shape "
+                             "[2, 1, 12, 16] on its first batch (of 2); expected logits [B, C, X, Y] = [2, 1, 16, 12]")
     log = tmp_path / "out" / "logs" / "train-source.log"
     assert err[0].endswith(f"(full traceback in {log})") and "check_logits" in log.read_text()
 
@@ -371,8 +372,9 @@ def test_synthesized_images_outside_the_unit_range_are_refused(tmp_path, monkeyp
     code, err = _cli(tmp_path, monkeypatch, capsys, "synthesizers", Overbright,
                      ["synthesizers={odd: {name: odd}}", "experiments=[{kind: nvs, synthesizer: odd, fractions: [0.5]}]"])
     assert code == 2 and len(err) == 1
-    assert err[0].startswith("vrkit: error: stage transform/odd/pitch-4/0.5: synthesizer 'odd' (source frame")
-    assert "returned images with values in [0.1, " in err[0] and "expected [0, 1] (full traceback in " in err[0]
+    assert err[0].startswith("vrkit: error: stage transform/odd/pitch-4/0.5: synthesizers plugin 'odd' returned images "
+                             "with values in [0.1, ")
+    assert "for source frame " in err[0] and "expected images in [0, 1] (full traceback in " in err[0]
     assert list((tmp_path / "out" / "logs").glob("transform-*.log"))
 
 

@@ -92,7 +92,7 @@ def test_check_plugin_loads_from_a_registry():
     reg.register("bev_models", "boring", BoringBEVModel)
     reg.register("bev_models", "shape", WrongShape)
     check_plugin("bev_models", "boring", registry=reg)
-    with pytest.raises(ConformanceError, match="BEV model WrongShape should return logits of shape"):
+    with pytest.raises(ConformanceError, match=r"BEV model WrongShape should return logits \[B, C, X, Y\]"):
         check_plugin("bev_models", "shape", registry=reg)
 
 
@@ -326,11 +326,11 @@ class SeedlessInit(BoringBEVModel):
 @pytest.mark.parametrize(
     "broken, check, message",
     [
-        (WrongShape, "check_output_shape", "BEV model WrongShape should return logits of shape [B, C, X, Y] = [2, 2, 32, 24] for 1 camera(s); found shape [2, 1, 32, 24]"),
+        (WrongShape, "check_output_shape", "BEV model WrongShape should return logits [B, C, X, Y] = [2, 2, 32, 24] for 1 camera(s); found logits of shape [2, 1, 32, 24]"),
         (IgnoresExtrinsics, "check_uses_extrinsics", "BEV model IgnoresExtrinsics should use the rotation of the extrinsics (cameras turned 30 deg in place change the logits); found identical logits"),
         (OnlyTranslation, "check_uses_extrinsics", "BEV model OnlyTranslation should use the rotation of the extrinsics (cameras turned 30 deg in place change the logits); found identical logits"),
         (OnlyRotation, "check_uses_extrinsics", "BEV model OnlyRotation should use the translation of the extrinsics (cameras moved 2 m sideways, not turned, change the logits); found identical logits"),
-        (Transposed, "check_output_shape", "BEV model Transposed should return logits of shape [B, C, X, Y] = [2, 2, 32, 24] for 1 camera(s); found shape [2, 2, 24, 32]"),
+        (Transposed, "check_output_shape", "BEV model Transposed should return logits [B, C, X, Y] = [2, 2, 32, 24] for 1 camera(s); found logits of shape [2, 2, 24, 32]"),
         (IgnoresIntrinsics, "check_uses_intrinsics", "BEV model IgnoresIntrinsics should use the intrinsics (focal lengths x1.5 change the logits); found identical logits"),
         (NoisyForward, "check_deterministic", "BEV model NoisyForward should return the same logits for the same input and seed (in eval mode); found a largest difference of"),
         (SeedlessInit, "check_deterministic", "BEV model SeedlessInit should initialise identically under the same torch.manual_seed; found different head.2.bias"),
@@ -602,7 +602,7 @@ def test_example_options_may_name_the_grid():
     bev_checks.check_output_shape(WithGrid)
     assert seen and all(g == grid for g in seen)
     three = BEVGrid(x=(0.0, 16.0), y=(-8.0, 8.0), resolution=1.0, classes={"a": ("a",), "b": ("b",), "c": ("c",)})
-    with pytest.raises(ConformanceError, match=r"= \[2, 3, 16, 16\] for 1 camera\(s\); found shape \[2, 1, 16, 16\]"):
+    with pytest.raises(ConformanceError, match=r"= \[2, 3, 16, 16\] for 1 camera\(s\); found logits of shape \[2, 1, 16, 16\]"):
         bev_checks.check_output_shape(WrongShape, grid=three)
 
 

@@ -33,12 +33,11 @@ from vrkit.data.bev import BEVGrid
 from vrkit.errors import ConfigError, PluginError, VrkitError
 from vrkit.nn.precision import resolve_precision
 from vrkit.recipes.recipe import SOURCE, Checkpoint, DataSpec, EvalDataSpec, Experiment, OutputsSpec, PluginRef, Recipe, TrainSpec
-from vrkit.recipes.schema import RECIPE, ROTATION_DELTAS, TRAIN, Context, closest, format_path, key_path, origin_of
+from vrkit.recipes.schema import (OVERRIDE_FILE, RECIPE, ROTATION_DELTAS, TRAIN, Context, closest, format_path, key_path,
+                                  origin_of)
 
 __all__ = ["load_recipe", "read_recipe", "parse_override", "apply_override", "deep_merge", "OVERRIDE_FILE"]
 
-#: What errors name as the "file" of a value set on the command line.
-OVERRIDE_FILE = "--set"
 
 
 
@@ -346,10 +345,12 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any, origin: dict[tupl
         for key, s in cfg["synthesizers"].items()
     }
     train = _train_spec(cfg["train"])
+    _check_image_size(train, ctx, ("train", "image_size"))
     _check_stride(model, train, source, targets, ctx, ("train", "image_size"))
     experiments = _build_experiments(cfg, source, targets, synths, data_spec.adapter_for("eval"), ctx)
     for i, exp in enumerate(experiments):
         if exp.train != train:
+            _check_image_size(exp.train, ctx, ("experiments", i, "train", "image_size"))
             _check_stride(model, exp.train, source, targets, ctx, ("experiments", i, "train", "image_size"))
     checkpoint = _checkpoint(cfg["model"]["checkpoint"], ctx)
     weight_files = _weight_files(cfg["model"]["options"] or {}, ctx)
@@ -746,6 +747,18 @@ def _check_trainer(trainer: dict, ctx: Context) -> None:
             best = closest(key, known)
             hint = f"; did you mean {best!r}?" if best else ""
             raise ctx.error(("trainer", key), f"lightning.Trainer has no argument {key!r}{hint}")
+
+
+def _check_image_size(train: TrainSpec, ctx: Context, size_path: tuple) -> None:
+    """Hold ``train.image_size`` to the cap the rigs' sizes obey: else every prepare stage renders
+    before the train stage's first resize fails to allocate."""
+    from vrkit.rig.camera import image_size_problem
+
+    if train.image_size is not None:
+        w, h = train.image_size
+        problem = image_size_problem(w, h)
+        if problem:
+            raise ctx.error(size_path, f"{w}x{h} is {problem}")
 
 
 def _check_stride(model: PluginRef, train: TrainSpec, source, targets, ctx: Context, size_path: tuple) -> None:

@@ -54,6 +54,13 @@ class PluginRef:
             out["data_version"] = str(data_version)
         return out
 
+    @property
+    def label(self) -> str:
+        """How messages name the plugin: as registered, with its distribution
+        (``bev_models plugin 'lss' from vrkit``)."""
+        provider = self.distribution if self.distribution and not self.distribution.startswith("<") else ""
+        return f"{self.kind} plugin {self.name!r}" + (f" from {provider}" if provider else "")
+
     def create(self, **extra: Any) -> Any:
         """An instance built with the recipe's options plus ``extra`` (e.g. ``grid=`` for models)."""
         if self.cls is None:

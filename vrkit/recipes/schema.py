@@ -93,9 +93,18 @@ def key_path(key: str) -> tuple | None:
     return tuple(path)
 
 
+#: What errors name as the "file" of a value set on the command line.
+OVERRIDE_FILE = "--set"
+
+
 def origin_of(origins: Mapping[tuple, str], path: Sequence[str | int]) -> str | None:
-    """The file (or ``--set``) that set ``path``: the longest prefix of it found in ``origins``."""
+    """The file (or ``--set``) that set ``path``: the longest prefix of it found in ``origins``,
+    unless a ``--set`` changed a key under it (``--set rigs.source.resize=...`` under the
+    ``rigs.source`` of ``base.yaml``): overrides come last, so a message about ``path`` is about
+    what the override made of it."""
     path = tuple(path)
+    if any(f == OVERRIDE_FILE and len(p) > len(path) and p[:len(path)] == path for p, f in origins.items()):
+        return OVERRIDE_FILE
     for n in range(len(path), -1, -1):
         if path[:n] in origins:
             return origins[path[:n]]

@@ -89,6 +89,21 @@ def _check_stage_folder(stages: Path) -> None:
                     "stage folder", "an earlier run's stages folder", "outputs.stages")
 
 
+def _check_cache_writable() -> None:
+    """Refuse a render cache (``$VRKIT_CACHE``) that cannot be written before any stage runs."""
+    from vrkit.cache import CACHE_ENV, cache_root
+
+    root = cache_root()
+    try:
+        _check_writable(root)
+    except OutputError:
+        where = f"${CACHE_ENV}" if os.environ.get(CACHE_ENV) else "the default cache folder"
+        blocker = next((p for p in [root, *root.parents] if p.exists()), root)
+        reason = "is a file" if blocker.is_file() else "cannot be written"
+        raise OutputError(f"render cache {root} ({where}): {blocker} {reason}; set {CACHE_ENV} to a folder this "
+                          "user can write") from None
+
+
 def _check_writable(out: Path) -> None:
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -99,6 +114,40 @@ def _check_writable(out: Path) -> None:
         raise os_error(err, out) from None
 
 
+def _leaves_no_empty_run_folder(run: Callable[..., RunSummary]) -> Callable[..., RunSummary]:
+    """A run that fails before it finished anything removes the run folder it created, which
+    then held only the empty lock files of the stages it tried (and empty folders)."""
+
+    @functools.wraps(run)
+    def wrapper(plan: Plan, recipe: Recipe, out_dir: str | os.PathLike, *args: Any, **kwargs: Any) -> RunSummary:
+        out = Path(out_dir)
+        fresh = not os.path.lexists(out)
+        try:
+            return run(plan, recipe, out_dir, *args, **kwargs)
+        except BaseException:
+            if fresh:
+                _remove_scaffolding(out)
+            raise
+
+    return wrapper
+
+
+def _remove_scaffolding(out: Path) -> None:
+    """Remove ``out`` if it holds nothing but folders and files under ``stages/.locks/``."""
+    if not out.is_dir():
+        return
+    locks = out / STAGES_DIR / LOCKS
+    entries = sorted(out.rglob("*"), key=lambda p: len(p.parts), reverse=True)
+    if any(not p.is_dir() and p.parent != locks for p in entries):
+        return
+    for path in entries + [out]:
+        try:
+            path.rmdir() if path.is_dir() and not path.is_symlink() else path.unlink()
+        except OSError:  # another run began writing into it meanwhile: it is theirs now
+            return
+
+
+@_leaves_no_empty_run_folder
 def execute(
     plan: Plan,
     recipe: Recipe,
@@ -176,6 +225,8 @@ def execute(
                 )
             folders[dep] = found
 
+    if any(s.kind in ("prepare", "fit") for s in todo):  # they read data sets, which cache what they render
+        _check_cache_writable()
     adapters: dict[str, Any] = {}  # one instance of each data set for the whole run
     _check_plugins(recipe, todo, adapters)
     # Only now: a refused --only must leave no empty output folder behind. The stage store first:
@@ -365,8 +416,8 @@ def _compute(recipe: Recipe, stage: Stage, folders: dict[str, Path], progress: P
     ctx = StageContext(recipe, stage, {d: folders[d] for d in stage.deps}, tmp, progress.update, adapters=adapters)
     try:
         summary = RUNNERS[stage.kind](ctx)
-    except OSError as err:
-        raise os_error(err, tmp.parent) from None
+    except OSError as err:  # the path that failed, which may be outside the stage (the render cache)
+        raise os_error(err, err.filename or tmp.parent) from None
     except PluginFailure as err:
         raise PluginFailure(f"stage {stage.id}: {err} ({_write_log(out, stage, err)})") from None
     except VrkitError:

@@ -275,7 +275,7 @@ def run_transform(ctx: StageContext) -> dict[str, Any]:
     def frames():
         for k, (i, t) in enumerate(zip(chosen, which)):
             out = synth.synthesize(source[int(i)], rigs[int(t)])
-            check_synthesized(out, rigs[int(t)], info["synthesizer"], int(i))
+            check_synthesized(out, rigs[int(t)], ctx.recipe.synthesizers[info["synthesizer"]].label, int(i))
             yield out
             ctx.progress(k + 1, total)
 
@@ -288,25 +288,16 @@ def run_transform(ctx: StageContext) -> dict[str, Any]:
     return {"frames": total, "of": len(source), "targets": labels}
 
 
-def check_synthesized(out: Any, target: Any, name: str, index: int) -> None:
-    """Raise :class:`~vrkit.errors.PluginFailure` unless synthesizer ``name``'s frame (from source
-    frame ``index``) is of ``target``'s rig and size, with images in [0, 1] and a bool valid mask:
-    what its interface promises, and what training would otherwise silently take."""
-    from vrkit.data import Frame
+def check_synthesized(out: Any, target: Any, plugin: str, index: int) -> None:
+    """Raise :class:`~vrkit.errors.PluginFailure` unless the synthesizer's frame (from source frame
+    ``index``) is of ``target``'s rig and size, with images in [0, 1] and a bool valid mask:
+    what its interface promises, and what training would otherwise silently take. ``plugin``
+    names it (``PluginRef.label``)."""
+    from vrkit._checks import frame_problem
 
-    where = f"synthesizer {name!r} (source frame {index})"
-    if not isinstance(out, Frame):
-        raise PluginFailure(f"{where} returned a {type(out).__name__}; expected a vrkit.data.Frame")
-    if out.rig != target:
-        raise PluginFailure(f"{where} returned a frame of rig {out.rig.name!r}; expected the target rig {target.name!r}")
-    n, (w, h) = len(target.cameras), (target.cameras[0].width, target.cameras[0].height)
-    if list(out.images.shape) != [n, 3, h, w] or not out.images.is_floating_point():
-        raise PluginFailure(f"{where} returned {out.images.dtype} images {list(out.images.shape)}; expected float [{n}, 3, {h}, {w}]")
-    lo, hi = float(out.images.min()), float(out.images.max())
-    if not (0.0 <= lo and hi <= 1.0):  # also false for NaN
-        raise PluginFailure(f"{where} returned images with values in [{lo:.3g}, {hi:.3g}]; expected [0, 1]")
-    if out.valid is not None and (out.valid.dtype != torch.bool or list(out.valid.shape) != [n, 1, h, w]):
-        raise PluginFailure(f"{where} returned a {out.valid.dtype} valid mask {list(out.valid.shape)}; expected bool [{n}, 1, {h}, {w}]")
+    problem = frame_problem(out, target)
+    if problem is not None:
+        raise PluginFailure(f"{plugin} returned {problem.found} for source frame {index}; expected {problem.expected}")
 
 
 def _target_rig(ctx: StageContext, label: str):
@@ -447,6 +438,7 @@ def training_setup(ctx: StageContext) -> TrainingSetup:
 
     task = BEVTask(model, loss=spec.loss, pos_weight=spec.pos_weight, optimizer=spec.optimizer, lr=spec.lr, weight_decay=spec.weight_decay,
                    schedule=spec.schedule, min_visibility=r.min_visibility or None, eval_names=[], val_names=[])
+    task.plugin = r.model.label
     generator = torch.Generator().manual_seed(ctx.seed)
     loader = DataLoader(dataset, batch_size=spec.batch_size, shuffle=True, num_workers=spec.num_workers,
                         persistent_workers=spec.num_workers > 0, drop_last=len(dataset) > spec.batch_size,
@@ -572,7 +564,7 @@ def run_evaluate(ctx: StageContext) -> dict[str, Any]:
         for batch in loader:
             logits = model(batch["images"].to(device), batch["intrinsics"].to(device), batch["extrinsics"].to(device))
             if done == 0:
-                check_logits(logits, model, len(batch["images"]))
+                check_logits(logits, model, len(batch["images"]), ctx.recipe.model.label)
             # Probabilities in [0, 1] make torchmetrics threshold at 0.5 = logits > 0, never guess.
             prob = torch.sigmoid(logits.float())
             target = batch["bev"].to(device).long()

@@ -21,6 +21,7 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
+from vrkit._checks import logits_problem
 from vrkit.data.bev import BEVGrid
 from vrkit.errors import ShapeError
 from vrkit.geometry.transforms import OPENCV_TO_EGO, rotation_z
@@ -149,10 +150,9 @@ def check_output_shape(plugin: Any, grid: BEVGrid | None = None) -> None:
     for cameras in (1, 2):
         with torch.no_grad():
             out = _run(plugin, model, bev_inputs(2, cameras, h, w), f"2 x {cameras} camera(s) of {w}x{h}")
-        expected = [2, *grid.shape]
-        if not isinstance(out, torch.Tensor) or list(out.shape) != expected:
-            found = f"shape {list(out.shape)}" if isinstance(out, torch.Tensor) else f"a {type(out).__name__}"
-            raise fail(_subject(plugin), f"return logits of shape [B, C, X, Y] = {expected} for {cameras} camera(s)", found)
+        problem = logits_problem(out, [2, *grid.shape], values=False)  # values: check_output_dtype
+        if problem is not None:
+            raise fail(_subject(plugin), f"return {problem.expected} for {cameras} camera(s)", problem.found)
 
 
 def check_output_dtype(plugin: Any, grid: BEVGrid | None = None) -> None:
@@ -163,8 +163,9 @@ def check_output_dtype(plugin: Any, grid: BEVGrid | None = None) -> None:
         out = _run(plugin, model, _default_inputs(model), "float32 inputs")
     if not out.is_floating_point() or out.dtype != torch.float32:
         raise fail(_subject(plugin), "return float32 logits for float32 inputs", f"dtype {out.dtype}")
-    if not torch.isfinite(out).all():
-        raise fail(_subject(plugin), "return finite logits", "NaN or infinite values")
+    problem = logits_problem(out, list(out.shape))
+    if problem is not None:
+        raise fail(_subject(plugin), f"return {problem.expected}", problem.found)
 
 
 def check_image_sizes(plugin: Any, grid: BEVGrid | None = None) -> None:

@@ -15,6 +15,7 @@ from typing import Any
 
 import torch
 
+from vrkit._checks import frame_problem
 from vrkit.errors import ConfigError
 from vrkit.testing._base import Check, build, build_failure, fail, plugin_label
 
@@ -102,17 +103,9 @@ def check_output_rig_and_shapes(plugin: Any) -> None:
     frame = _frame()
     target = _target(frame)
     out = _synth(plugin, synth, frame, target, "into a turned rig resized to 96x48")
-    n = len(target.cameras)
-    if out.rig != target:
-        raise fail(_subject(plugin), f"return a frame of the target rig {target.name!r}", f"rig {out.rig.name!r}")
-    if list(out.images.shape) != [n, 3, 48, 96] or not out.images.is_floating_point():
-        raise fail(_subject(plugin), f"return float images [{n}, 3, 48, 96] for a 96x48 target", f"{out.images.dtype} {list(out.images.shape)}")
-    if out.valid is None or out.valid.dtype != torch.bool or list(out.valid.shape) != [n, 1, 48, 96]:
-        found = "no valid mask" if out.valid is None else f"{out.valid.dtype} {list(out.valid.shape)}"
-        raise fail(_subject(plugin), f"return a bool valid mask [{n}, 1, 48, 96]", found)
-    lo, hi = float(out.images.min()), float(out.images.max())
-    if lo < 0 or hi > 1:
-        raise fail(_subject(plugin), "return images in [0, 1]", f"values in [{lo:.3g}, {hi:.3g}]")
+    problem = frame_problem(out, target, require_valid=True)
+    if problem is not None:
+        raise fail(_subject(plugin), f"return {problem.expected} for a 96x48 target", problem.found)
 
 
 def check_boxes_unchanged(plugin: Any) -> None:

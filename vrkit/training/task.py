@@ -16,20 +16,19 @@ from vrkit.training.losses import LOSSES, bev_loss
 __all__ = ["BEVTask", "NonFiniteLossError", "SCHEDULES", "OPTIMIZERS", "IGNORE_INDEX", "counted_cells", "check_logits"]
 
 
-def check_logits(logits: Any, model: BEVModel, batch: int) -> None:
+def check_logits(logits: Any, model: BEVModel, batch: int, plugin: str | None = None) -> None:
     """Raise :class:`~vrkit.errors.PluginFailure` unless ``logits`` are finite floats ``[B, C, X, Y]``
-    on the model's grid: what the runner checks on a model's first batch, before any loss."""
-    name = type(model).__name__
-    expected = [batch, *model.grid.shape]
-    if not isinstance(logits, torch.Tensor):
-        raise PluginFailure(f"BEV model {name} returned a {type(logits).__name__}; expected logits [B, C, X, Y] = {expected}")
-    if list(logits.shape) != expected:
-        raise PluginFailure(f"BEV model {name} returned logits of shape {list(logits.shape)} for a batch of {batch}; "
-                            f"expected [B, C, X, Y] = {expected} on the recipe's grid ({model.grid.shape[0]} classes, "
-                            f"{model.grid.shape[1]} x {model.grid.shape[2]} cells)")
-    if not logits.is_floating_point() or not bool(torch.isfinite(logits).all()):
-        raise PluginFailure(f"BEV model {name} returned {'non-float' if not logits.is_floating_point() else 'NaN or infinite'} "
-                            f"logits on its first batch; expected finite floats")
+    on the model's grid: what the runner checks on a model's first batch, before any loss.
+    ``plugin`` names the model in the message (the recipe's ``PluginRef.label``; else its class)."""
+    from vrkit._checks import logits_problem
+
+    problem = logits_problem(logits, [batch, *model.grid.shape])
+    if problem is not None:
+        c, x, y = model.grid.shape
+        grid = (f" on the recipe's grid ({c} {'class' if c == 1 else 'classes'}, {x} x {y} cells)"
+                if problem.expected.startswith("logits [") else "")
+        raise PluginFailure(f"{plugin or f'BEV model {type(model).__name__}'} returned {problem.found} on its first batch "
+                            f"(of {batch}); expected {problem.expected}{grid}")
 
 SCHEDULES = ("cosine", "onecycle", "constant")
 OPTIMIZERS = ("adamw", "adam")
@@ -73,6 +72,9 @@ class BEVTask(L.LightningModule):
     a ``"vrkit_model"`` entry naming the model class, its grid and options, so a runner can
     rebuild it; load with ``BEVTask.load_from_checkpoint(path, model=model)``.
     """
+
+    #: How failures name the model (``PluginRef.label``, which the runner sets); None: its class.
+    plugin: str | None = None
 
     def __init__(
         self,
@@ -163,7 +165,7 @@ class BEVTask(L.LightningModule):
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         logits = self(batch["images"], batch["intrinsics"], batch["extrinsics"])
         if not self._output_checked:  # the first batch: a wrong shape must not end in a loss-shape traceback
-            check_logits(logits, self.model, batch["images"].shape[0])
+            check_logits(logits, self.model, batch["images"].shape[0], self.plugin)
             self._output_checked = True
         target, mask = self._targets(batch)
         loss = self._loss(logits, target, mask)
