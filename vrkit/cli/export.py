@@ -75,7 +75,7 @@ def parse_plugin_spec(text: str, what: str) -> tuple[str, dict[str, Any]]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vrkit.cli import check_output_folder
+    from vrkit.cli import check_output_folder, parse_frames
     from vrkit.cli.rig import parse_size
     from vrkit.registry import default_registry
     from vrkit.rig import load_rig
@@ -92,18 +92,12 @@ def run(args: argparse.Namespace) -> int:
     if args.size:
         rig = (rig or data.source_rig()).resized(*parse_size(args.size))
     splits = args.split or list(data.splits())
-    try:
-        parts = [int(p) if p.strip() else None for p in args.frames.split(":")] if args.frames else [None, None]
-        if len(parts) > 3:
-            raise ValueError
-        window = slice(*parts)
-    except (ValueError, TypeError):
-        raise ConfigError(f"expected --frames A:B with integers, got {args.frames!r}", key="--frames") from None
+    parse_frames(args.frames, 0)  # its syntax alone, before any split is read
     selected = {}
     for split in splits:
         data.check_split(split)
         frames = data.frames(split, rig)
-        selected[split] = _Window(frames, range(len(frames))[window])
+        selected[split] = _Window(frames, parse_frames(args.frames, len(frames), f"split {split!r}"))
     out = exporter.export(selected, args.out, overwrite=args.force, progress=True)
     total = sum(len(f) for f in selected.values())
     print(f"wrote {total} frame(s) of split(s) {', '.join(splits)} from {source_name} as {format_name} to {out}")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from typing import Sequence
 
@@ -39,6 +40,7 @@ def _command(argv: Sequence[str] | None) -> str | None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``vrkit`` console script. User errors print one line and exit 2; an
     operating-system error (a file in the way, a full disk) prints one line and exits 1."""
+    quiet_native_libraries()
     parser = build_parser(argv)
     args = parser.parse_args(argv)
     try:
@@ -53,6 +55,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("vrkit: interrupted", file=sys.stderr)
         return 130
+
+
+def quiet_native_libraries() -> None:
+    """Keep native libraries' own warnings off the terminal: OpenCV's ``[ WARN ] ... imread_``
+    for a missing file landed in the middle of a progress bar, where vrkit's own one-line error
+    says the same thing with the frame's name. Errors still show; ``OPENCV_LOG_LEVEL`` set by the
+    user wins. The variable reaches worker processes too; a cv2 already imported is told directly."""
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+    cv2 = sys.modules.get("cv2")
+    if cv2 is not None and hasattr(cv2, "setLogLevel") and os.environ["OPENCV_LOG_LEVEL"] == "ERROR":
+        cv2.setLogLevel(2)  # cv::utils::logging::LOG_LEVEL_ERROR
 
 
 def _version() -> str:

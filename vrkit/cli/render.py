@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from vrkit.cache import atomic_write_bytes, atomic_write_text
-from vrkit.cli import check_output_folder
+from vrkit.cli import check_output_folder, parse_frames
 from vrkit.cli.rig import parse_perturb, parse_size
 from vrkit.errors import ConfigError
 from vrkit.registry import get_plugin
@@ -84,14 +84,9 @@ def run(args: argparse.Namespace) -> int:
     if args.perturb:
         rig = rig.perturb(**parse_perturb(args.perturb))
     frames = frames_for(rig)
-    try:
-        parts = [int(p) if p.strip() else None for p in args.frames.split(":")] if args.frames else [None, None]
-        indices = range(len(frames))[slice(*parts)]
-    except (ValueError, TypeError):
-        raise ConfigError(f"expected --frames A:B with integers, got {args.frames!r}", key="--frames") from None
+    indices = parse_frames(args.frames, len(frames))
     if len(indices) == 0:
-        raise ConfigError(f"--frames {args.frames!r} selects no frame of the {len(frames)} the scene has "
-                          f"(0:{len(frames)})", key="--frames")
+        raise ConfigError("the scene has no frames", key="SCENE")
     grid = BEVGrid()
     out = Path(args.out)
     # A context manager: a failing frame closes the bar first, so the error gets a line of its own.

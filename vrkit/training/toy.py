@@ -25,6 +25,7 @@ import torch
 from vrkit.data.boxes import Boxes3D
 from vrkit.data.frame import Frame
 from vrkit.data.sequence import LazyFrames
+from vrkit.errors import ConfigError
 from vrkit.interfaces import DatasetAdapter
 from vrkit.rig import RigSpec, preset
 
@@ -155,6 +156,8 @@ class ToyBoxWorld(DatasetAdapter):
         return {"num_frames": 2, "rig": toy_rig(width=64, height=32)}
 
     def __init__(self, num_frames: int = 64, seed: int = 0, cars: tuple[int, int] = (4, 10), area: tuple[tuple[float, float], tuple[float, float]] = ((3.0, 50.0), (-25.0, 25.0)), rig: RigSpec | None = None, min_visible_pixels: int = 3):
+        if isinstance(num_frames, bool) or not isinstance(num_frames, int) or num_frames < 0:
+            raise ConfigError(f"expected a whole number of frames >= 0, got {num_frames!r}", key="num_frames")
         self.num_frames, self.seed, self.cars, self.area = int(num_frames), int(seed), tuple(cars), area
         self._rig = rig or toy_rig()
         self.min_visible_pixels = min_visible_pixels
