@@ -280,11 +280,15 @@ def test_paper_recipe_runs_source_and_oracles_on_a_tiny_tree(tmp_path, one_torch
         "model.options={stride: 8, depth: [2.0, 18.0, 4.0], channels: 8, bev_channels: 8}", "train.image_size=[32, 24]",
         "train.max_steps=2", "train.batch_size=2", "train.augment=false", "trainer.enable_progress_bar=false",
         "trainer.accelerator=cpu", "outputs.plots=false", "outputs.html=false"])
+    assert recipe.data.adapter.options["bev"] == "released"  # the paper's numbers are on the release's masks
     plan = build_plan(recipe)
     assert {"train/oracle/pitch-4", "train/oracle/height15"} <= set(plan.ids)
     execute(plan, recipe, tmp_path / "out", quiet=True)
     folders = stage_folders(plan, tmp_path / "out")
-    data = VRBenchAdapter(root=root)
+    data = VRBenchAdapter(root=root, bev="released")
+    prepared = load_prepared(folders["prepare/source/test"])
+    frame = data.frames("test", data.source_rig())[0]
+    assert torch.equal(prepared["bev"][0].bool(), data.bev_labels(frame, recipe.grid).bool())  # scored on those
     for name in ("pitch-4", "height15"):
         prepared = load_prepared(folders[f"prepare/{name}/train"])
         cam = data.viewpoints()[name].cameras[0]
@@ -307,3 +311,13 @@ def test_a_non_finite_box_names_the_file_and_the_frame(tmp_path):
     info.write_text(json.dumps(data))
     with pytest.raises(DataError, match=rf"info.json: boxes\[{frame}\]: box 0 has a non-finite corner; expected numbers"):
         carla_mod.read_boxes(info)
+
+
+def test_a_frame_whose_image_is_missing_is_refused_naming_it(tmp_path):
+    root = write_carla_tree(tmp_path / "gone", viewpoints=("pitch0",), frames=3)
+    image = next(p for p in sorted((root / "pitch0").rglob("0001_00.*")) if "town05" in p.parts)  # a test town
+    image.unlink()
+    with pytest.raises(DataError) as info:
+        VRBenchAdapter(root=root).frames("test")
+    assert str(info.value).startswith(f"{image.with_suffix('.jpg')}: image missing for frame 1 (")
+    assert "info.json has its boxes)" in str(info.value)

@@ -193,3 +193,29 @@ def test_a_nan_orientation_is_refused_naming_the_label(tmp_path):
         warnings.simplefilter("error")  # refused, not dropped with a RuntimeWarning
         with pytest.raises(DataError, match=r"00000.json: label 0: cuboid3d_rig center, dimensions and orientation must be finite"):
             data_set.frames("test")[0]
+
+
+def test_a_frame_whose_image_is_missing_is_refused_naming_it(tmp_path):
+    root = write_drivesim_tree(tmp_path / "gone", indices=(0,), frames=2)
+    (image,) = [p for p in sorted((root / "frames").rglob("*")) if p.is_file() and p.stem == "00001"]
+    image.unlink()
+    data_set = VRBenchAdapter(root=root)
+    with pytest.raises(DataError) as info:
+        data_set.frames("test")
+    assert str(info.value).startswith(f"{image}: image missing for frame 00001 (")
+    assert "00001.json has its labels)" in str(info.value)
+
+
+def test_a_nan_occlusion_ratio_is_refused_naming_the_label(tmp_path):
+    import json
+
+    root = write_drivesim_tree(tmp_path / "nan", indices=(0,), frames=1)
+    (path,) = sorted((root / "sql_template" / "features" / SESSION).rglob("00000.json"))
+    items = json.loads(path.read_text())
+    data = json.loads(items[0]["data"])
+    ratio = next(a for a in data["shape2d"]["attributes"] if a["name"] == "occlusion_ratio")
+    ratio["numerical"] = float("nan")
+    items[0]["data"] = json.dumps(data)
+    path.write_text(json.dumps(items))
+    with pytest.raises(DataError, match=r"00000.json: label 0: occlusion_ratio is nan; expected a number in \[0, 1\]"):
+        VRBenchAdapter(root=root).frames("test")[0]

@@ -341,8 +341,13 @@ class VRBenchAdapter(DatasetAdapter):
             if calib != view["calib"]:
                 self._check_episode(name, calib[1], info)
             rig = self._rigs[name] if calib == view["calib"] else self._carla_rig(name, calib, view["size"], where=str(info))
+            labelled = _carla.read_boxes(info)
+            unseen = sorted(set(labelled) - set(numbers))
+            if unseen:  # labelled, but its image is gone: leaving the frame out would be silent
+                raise DataError(f"{folder / f'{unseen[0]:04d}_{_carla.CARLA_CAMERAS[self.cameras[0]]:02d}.jpg'}: image "
+                                f"missing for frame {unseen[0]} ({info} has its boxes)"
+                                + (f"; and {len(unseen) - 1} more frame(s)" if len(unseen) > 1 else ""))
             if self.missing_labels == "skip":
-                labelled = _carla.read_boxes(info)
                 numbers = [i for i in numbers if i in labelled]
             group = str(folder.relative_to(self.root))
             for k, (i, nb) in enumerate(zip(numbers, neighbour_map(numbers, len(entries)))):
@@ -452,6 +457,11 @@ class VRBenchAdapter(DatasetAdapter):
             labels_dir = self.root / "sql_template" / "features" / session / name
             have = {p.stem for p in labels_dir.glob("*.json")} if labels_dir.is_dir() else set()
             files = s["files"]
+            unseen = sorted(have - {f.stem for f in files})
+            if unseen:  # labelled, but its image is gone: leaving the frame out would be silent
+                raise DataError(f"{s['dir'] / (unseen[0] + files[0].suffix)}: image missing for frame {unseen[0]} "
+                                f"({labels_dir / (unseen[0] + '.json')} has its labels)"
+                                + (f"; and {len(unseen) - 1} more frame(s)" if len(unseen) > 1 else ""))
             missing = [f for f in files if f.stem not in have]
             if missing and self.missing_labels == "error":
                 raise DataError(

@@ -213,7 +213,12 @@ def _attributes(item: Mapping, where: str) -> tuple[Mapping | None, float | None
     cuboid, ratio = None, None
     for a in attrs:
         if a.get("name") == "occlusion_ratio":
-            ratio = float(a.get("numerical"))
+            try:
+                ratio = float(a.get("numerical"))
+            except (TypeError, ValueError):
+                ratio = math.nan
+            if not 0.0 <= ratio <= 1.0:  # NaN too: it would drop the box without a word
+                raise DataError(f"{where}: occlusion_ratio is {a.get('numerical')!r}; expected a number in [0, 1]")
         elif a.get("name") == "cuboid3d_rig":
             cuboid = a.get("cuboid3d")
     return cuboid, ratio

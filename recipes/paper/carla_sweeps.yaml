@@ -33,6 +33,10 @@ data:
     root: null                   # required: --set data.options.root=PATH
     layout: carla
     max_frames: {test: 5000}     # the paper's 5000 test images per rig
+    # The paper's numbers are scored on the released loaders' masks (rounded box vertices filled,
+    # about half a cell larger towards +x and +y), which vrkit's cell-centre rule matches at IoU
+    # 0.745 only: train and score on those (docs/vrbench.md, "Labels"). bev: vrkit for vrkit's own.
+    bev: released
   train_split: train             # Town03
   test_split: test               # Town05
 
