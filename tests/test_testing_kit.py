@@ -232,6 +232,15 @@ class IgnoresIntrinsics(BoringBEVModel):
         return super().forward(images, fixed.expand_as(intrinsics), extrinsics)
 
 
+class FirstCameraOnly(BoringBEVModel):
+    """Reads camera 0 alone: every check that changes all cameras at once passes."""
+
+    def forward(self, images, intrinsics, extrinsics):
+        n = images.shape[1]
+        return super().forward(images[:, :1].expand_as(images), intrinsics[:, :1].expand(-1, n, -1, -1),
+                               extrinsics[:, :1].expand(-1, n, -1, -1))
+
+
 class NoisyForward(BoringBEVModel):
     def forward(self, images, intrinsics, extrinsics):
         out = super().forward(images, intrinsics, extrinsics)
@@ -332,6 +341,7 @@ class SeedlessInit(BoringBEVModel):
         (OnlyRotation, "check_uses_extrinsics", "BEV model OnlyRotation should use the translation of the extrinsics (cameras moved 2 m sideways, not turned, change the logits); found identical logits"),
         (Transposed, "check_output_shape", "BEV model Transposed should return logits [B, C, X, Y] = [2, 2, 32, 24] for 1 camera(s); found logits of shape [2, 2, 24, 32]"),
         (IgnoresIntrinsics, "check_uses_intrinsics", "BEV model IgnoresIntrinsics should use the intrinsics (focal lengths x1.5 change the logits); found identical logits"),
+        (FirstCameraOnly, "check_uses_every_camera", "BEV model FirstCameraOnly should use every camera's image (changing camera 1's alone changes the logits); found identical logits"),
         (NoisyForward, "check_deterministic", "BEV model NoisyForward should return the same logits for the same input and seed (in eval mode); found a largest difference of"),
         (SeedlessInit, "check_deterministic", "BEV model SeedlessInit should initialise identically under the same torch.manual_seed; found different head.2.bias"),
         (DetachedEncoder, "check_gradient_flow", "BEV model DetachedEncoder should give a non-zero gradient to every trainable parameter (declare legitimately unused ones in unused_parameters); found 4 of 8 trainable parameter tensors (50%) without gradient: encoder.0.weight, encoder.0.bias, encoder.2.weight, encoder.2.bias"),
@@ -349,6 +359,16 @@ def test_broken_bev_models_fail_for_the_right_reason(broken, check, message):
     with pytest.raises(ConformanceError) as info:
         getattr(bev_checks, check)(broken)
     assert str(info.value).startswith(message)
+
+
+def test_only_the_per_camera_check_sees_a_first_camera_only_model():
+    failed = []
+    for check in bev_checks.BEV_CHECKS:
+        try:
+            check.func(FirstCameraOnly)
+        except ConformanceError:
+            failed.append(check.name)
+    assert failed == ["check_uses_every_camera"]
 
 
 def test_declared_unused_parameters_are_exempt():
@@ -608,6 +628,11 @@ def test_example_options_may_name_the_grid():
 
 @parametrize_with_checks([HardCodedDtype], expected_failed_checks={"check_follows_dtype": "float32 only (test of xfail)"})
 def test_expected_failures_in_use(plugin, check):
+    check(plugin)
+
+
+@parametrize_with_checks([FirstCameraOnly], expected_failed_checks={"check_uses_every_camera": "single-camera by design"})
+def test_a_single_camera_model_declares_the_per_camera_check(plugin, check):
     check(plugin)
 
 

@@ -429,6 +429,26 @@ def check_uses_images(plugin: Any, grid: BEVGrid | None = None) -> None:
         raise fail(_subject(plugin), "use the images (different images change the logits)", "identical logits")
 
 
+def check_uses_every_camera(plugin: Any, grid: BEVGrid | None = None) -> None:
+    """Each camera's image reaches the logits: changing one camera's image alone changes them.
+
+    :func:`check_uses_images` and the extrinsics checks change every camera at once, so a model
+    that reads only the first camera passed them. A model single-camera by design declares this
+    check in ``expected_failed_checks``."""
+    grid = _grid(plugin, grid)
+    model = _make(plugin, grid).eval()
+    images, K, E = _default_inputs(model)
+    other = _default_inputs(model, seed=7)[0]
+    with torch.no_grad():
+        base = _run(plugin, model, (images, K, E), "seeded inputs")
+        for k in range(images.shape[1]):
+            changed = images.clone()
+            changed[:, k] = other[:, k]
+            if not _differs(base, _run(plugin, model, (changed, K, E), f"camera {k}'s image changed")):
+                raise fail(_subject(plugin), f"use every camera's image (changing camera {k}'s alone changes the logits)",
+                           "identical logits")
+
+
 BEV_CHECKS: tuple[Check, ...] = tuple(
     Check(f.__name__, f, "bev_models")
     for f in (
@@ -445,6 +465,7 @@ BEV_CHECKS: tuple[Check, ...] = tuple(
         check_uses_extrinsics,
         check_uses_intrinsics,
         check_uses_images,
+        check_uses_every_camera,
     )
 )
 
