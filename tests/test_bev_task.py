@@ -89,8 +89,10 @@ def test_a_model_whose_first_batch_is_not_finite_is_named():
         check_logits(torch.full((2, *GRID.shape), float("nan")), model, 2)
     with pytest.raises(PluginFailure, match="^bev_models plugin 'const' from acme-vr returned NaN or infinite logits"):
         check_logits(torch.full((2, *GRID.shape), float("nan")), model, 2, "bev_models plugin 'const' from acme-vr")
-    with pytest.raises(PluginFailure, match=r"returned logits of shape \[1, "):
+    with pytest.raises(PluginFailure, match=r"returned logits of shape \[1, ") as info:
         check_logits(torch.zeros(1, *GRID.shape), model, 2)
+    n = GRID.shape[0]
+    assert f"({n} {'class' if n == 1 else 'classes'}, " in str(info.value) and "(1 classes" not in str(info.value)
 
 
 def test_checkpoints_load_with_weights_only(world, tmp_path):

@@ -89,8 +89,10 @@ def test_unknown_name_lists_known_and_closest():
     with pytest.raises(PluginNotFoundError) as info:
         reg.get("bev_models", "lsss")
     msg = str(info.value)
-    assert "no bev_models plugin named 'lsss'; did you mean 'lss'?" in msg
-    assert "Known bev_models: cvt, lss" in msg and "\n" not in msg
+    assert msg == "no bev_models plugin named 'lsss'; did you mean 'lss'? known bev_models: cvt, lss"
+    with pytest.raises(PluginNotFoundError) as info:  # nothing close: still two clauses, not two sentences run together
+        reg.get("bev_models", "nosuch")
+    assert str(info.value) == "no bev_models plugin named 'nosuch'; known bev_models: cvt, lss"
 
 
 def test_unknown_name_mentions_other_kind():
@@ -155,8 +157,17 @@ def test_create_unknown_option_suggests_and_lists():
         reg.create("bev_models", "two", grid=GRID, width=3, dept=2.0)
     assert str(info.value) == (
         "dept: bev_models plugin 'two': unknown option 'dept'; did you mean 'depth'? "
-        "Accepted parameters: grid, width, depth=1.0"
+        "accepted parameters: grid, width, depth=1.0"
     )
+
+
+def test_options_the_caller_supplies_are_not_listed_as_accepted():
+    from vrkit.registry import check_options
+    from fixtures.lazy_plugin import NeedsTwo
+
+    with pytest.raises(ConfigError) as info:  # a recipe may not set a BEV model's grid: do not offer it
+        check_options(NeedsTwo, {"grid": None, "width": 3, "gird": 1}, plugin="bev_models plugin 'two'", supplied=("grid",))
+    assert str(info.value) == "gird: bev_models plugin 'two': unknown option 'gird'; accepted parameters: width, depth=1.0"
 
 
 def test_create_missing_option():
@@ -455,6 +466,8 @@ def test_check_one_plugin_by_name_or_kind_and_name(capsys):
     assert [r["name"] for r in json.loads(capsys.readouterr().out)] == ["plain"]
     with pytest.raises(ConfigError, match="no installed plugin 'nope'; expected NAME or KIND:NAME, one of bev_models:boring"):
         plugins_cli.run(argparse.Namespace(check="nope", json=False, kind=None), registry=reg)
+    with pytest.raises(ConfigError, match=r"^--check: no installed plugin 'borin'; did you mean 'boring'\? expected NAME or KIND:NAME"):
+        plugins_cli.run(argparse.Namespace(check="borin", json=False, kind=None), registry=reg)
 
 
 def test_disabling_one_distributions_provider_keeps_the_other(tmp_path):
@@ -488,8 +501,8 @@ def test_a_third_party_lss_leaves_the_shipped_recipes_working(tmp_path, capsys):
     assert len(build_plan(recipe)) > 0
     reg.get("bev_models", "lss")
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["vrkit: warning: bev_models plugin 'lss' is vrkit's own; acme-vr==0.3 (acme-vr:lss) also registers it "
-                   "and is reached as 'distribution:lss'"]
+    assert err == ["vrkit: warning: bev_models plugin 'lss' is vrkit's own; acme-vr==0.3 also registers it, reached as "
+                   "'acme-vr:lss'"]
     assert reg.get("bev_models", "acme-vr:lss").__name__ == "LazyModel"
 
 

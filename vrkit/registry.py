@@ -49,7 +49,7 @@ import os
 import re
 import sys
 from dataclasses import dataclass
-from typing import Any, Iterable
+from typing import Any, Iterable, Sequence
 
 from vrkit.errors import ConfigError, PluginConflictError, PluginLoadError, PluginNotFoundError
 
@@ -270,9 +270,11 @@ class Registry:
         if len(providers) > 1:
             first = _first_party(providers)
             if first is not None:
-                others = ", ".join(f"{p.provider} ({p.distribution}:{name})" for p in providers if p is not first)
-                self._warn_once((kind, name), f"vrkit: warning: {kind} plugin {name!r} is vrkit's own; {others} "
-                                              f"also registers it and is reached as 'distribution:{name}'")
+                others = [p for p in providers if p is not first]
+                reach = " or ".join(f"'{p.distribution}:{name}'" for p in others)
+                self._warn_once((kind, name), f"vrkit: warning: {kind} plugin {name!r} is vrkit's own; "
+                                              f"{', '.join(p.provider for p in others)} also "
+                                              f"{'registers' if len(others) == 1 else 'register'} it, reached as {reach}")
                 return first
             listed = " and ".join(f"{p.provider} ({p.target})" for p in providers)
             raise PluginConflictError(
@@ -290,9 +292,8 @@ class Registry:
         known = self.names(kind)
         msg = f"no {kind} plugin named {name!r}"
         close = difflib.get_close_matches(name, known, n=1)
-        if close:
-            msg += f"; did you mean {close[0]!r}?"
-        msg += f" Known {kind}: {', '.join(known) if known else '(none installed)'}"
+        msg += f"; did you mean {close[0]!r}? " if close else "; "
+        msg += f"known {kind}: {', '.join(known) if known else '(none installed)'}"
         elsewhere = [k for k in KINDS if k != kind and (k, name) in self._entries]
         if elsewhere:
             msg += f" ({name!r} is a plugin of kind {', '.join(elsewhere)})"
@@ -400,10 +401,12 @@ def plugin_names(kind: str) -> list[str]:
     return default_registry().names(kind)
 
 
-def check_options(cls: type, options: dict[str, Any], *, plugin: str | None = None) -> None:
+def check_options(cls: type, options: dict[str, Any], *, plugin: str | None = None, supplied: Sequence[str] = ()) -> None:
     """Raise :class:`ConfigError` when ``cls(**options)`` would not bind to the constructor.
 
-    The message names the offending option, the closest accepted one and all accepted parameters.
+    The message names the offending option, the closest accepted one and all accepted parameters,
+    less ``supplied``: those the caller sets itself (a BEV model's ``grid``), which a recipe may
+    not, so listing them as accepted would invite a refused option.
     """
     label = plugin or cls.__name__
     try:
@@ -416,15 +419,17 @@ def check_options(cls: type, options: dict[str, Any], *, plugin: str | None = No
     if not takes_any:
         for key in options:
             if key not in named:
-                close = difflib.get_close_matches(key, named, n=1)
-                hint = f"; did you mean {close[0]!r}?" if close else ""
-                raise ConfigError(f"{label}: unknown option {key!r}{hint} Accepted parameters: {_accepted(cls)}", key=key)
+                close = difflib.get_close_matches(key, [n for n in named if n not in supplied], n=1)
+                hint = f"did you mean {close[0]!r}? " if close else ""
+                raise ConfigError(f"{label}: unknown option {key!r}; {hint}accepted parameters: {_accepted(cls, supplied)}",
+                                  key=key)
     missing = [
         n for n, p in params.items()
         if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.default is p.empty and n not in options
     ]
     if missing:
-        raise ConfigError(f"{label}: missing required option(s) {', '.join(missing)}; accepted parameters: {_accepted(cls)}")
+        raise ConfigError(f"{label}: missing required option(s) {', '.join(missing)}; accepted parameters: "
+                          f"{_accepted(cls, supplied)}")
     for key, value in options.items():
         p = params.get(key)
         wanted = _simple_types(p.annotation) if p is not None else None
@@ -497,13 +502,15 @@ def _validate_class(kind: str, obj: Any) -> None:
         raise TypeError(f"{obj.__qualname__} does not implement the abstract method(s) {missing}")
 
 
-def _accepted(cls: type) -> str:
+def _accepted(cls: type, supplied: Sequence[str] = ()) -> str:
     try:
         params = inspect.signature(cls).parameters.values()
     except (TypeError, ValueError):
         return "(unknown)"
     shown = []
     for p in params:
+        if p.name in supplied:
+            continue
         if p.kind is p.VAR_KEYWORD:
             shown.append(f"**{p.name}")
         elif p.kind is p.VAR_POSITIONAL:

@@ -67,8 +67,13 @@ def _selected(infos: list[PluginInfo], check: Any, registry: Registry) -> list[P
     kind, _, name = check.rpartition(":") if check.count(":") == 1 and check.split(":", 1)[0] in KINDS else ("", "", check)
     chosen = [i for i in infos if name in (i.name, f"{i.distribution}:{i.name}") and (not kind or i.kind == kind)]
     if not chosen:
+        from vrkit.recipes.schema import closest
+
         known = sorted({f"{i.kind}:{i.name}" for i in infos})
-        raise ConfigError(f"no installed plugin {check!r}; expected NAME or KIND:NAME, one of {', '.join(known)}", key="--check")
+        best = closest(name, sorted({i.name for i in infos if not kind or i.kind == kind}))
+        hint = f"did you mean {best!r}? " if best else ""
+        raise ConfigError(f"no installed plugin {check!r}; {hint}expected NAME or KIND:NAME, one of {', '.join(known)}",
+                          key="--check")
     return chosen
 
 

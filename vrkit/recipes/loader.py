@@ -578,7 +578,8 @@ def _plugin(registry, kind: str, name: str, options: dict, ctx: Context, name_pa
     from vrkit.registry import check_options
 
     try:
-        check_options(cls, {**options, **{a: None for a in runner_args}}, plugin=f"{kind} plugin {name!r}")
+        check_options(cls, {**options, **{a: None for a in runner_args}}, plugin=f"{kind} plugin {name!r}",
+                      supplied=runner_args)
     except ConfigError as err:
         sub = (*options_path, err.key) if err.key else options_path
         raise ConfigError(err.message, file=ctx.file_of(sub), key=format_path(sub)) from err
