@@ -38,8 +38,7 @@ from vrkit.geometry.transforms import matrix_to_quaternion
 from vrkit.interfaces import Exporter
 from vrkit.rig import PinholeModel
 
-from vrkit_nuscenes.reader import LIDAR, SPLITS_FILE
-from vrkit_nuscenes.tables import TABLE_NAMES, VISIBILITY_LEVELS, visibility_token
+from vrkit_nuscenes.tables import LIDAR, SPLITS_FILE, TABLE_NAMES, VISIBILITY_LEVELS, visibility_token
 
 __all__ = ["NuScenesExporter", "export_nuscenes", "LIDAR_TRANSLATION"]
 

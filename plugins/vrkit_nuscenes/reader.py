@@ -40,7 +40,7 @@ from vrkit.interfaces import DatasetAdapter
 from vrkit.rig import CameraSpec, PinholeModel, RigSpec
 
 from vrkit_nuscenes.bev import DEFAULT_DEFINITION, bev_grid, bev_labels, vehicle_definition
-from vrkit_nuscenes.tables import Tables, load_tables, safe_path, visibility_fraction
+from vrkit_nuscenes.tables import LIDAR, SPLITS_FILE, Tables, load_tables, safe_path, visibility_fraction
 
 __all__ = ["NuScenesAdapter", "MINI_SPLITS", "SPLITS_FILE", "image_size", "pose_matrix", "read_points"]
 
@@ -50,10 +50,6 @@ MINI_SPLITS: dict[str, tuple[str, ...]] = {
     "val": ("scene-0103", "scene-0916"),
 }
 
-#: A ``{split: [scene names]}`` file in the version folder (written by the exporter) that names the splits.
-SPLITS_FILE = "splits.json"
-
-LIDAR = "LIDAR_TOP"
 _EGO_FRAMES = ("lidar", "camera")
 
 

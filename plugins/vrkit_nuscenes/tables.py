@@ -16,7 +16,14 @@ from typing import Any, Iterable, Mapping
 
 from vrkit.errors import DataError
 
-__all__ = ["TABLE_NAMES", "VISIBILITY_LEVELS", "Tables", "load_tables", "safe_path", "visibility_fraction", "visibility_token"]
+__all__ = ["TABLE_NAMES", "VISIBILITY_LEVELS", "LIDAR", "SPLITS_FILE", "Tables", "load_tables", "safe_path", "visibility_fraction",
+           "visibility_token"]
+
+#: A ``{split: [scene names]}`` file in the version folder (written by the exporter) that names the splits.
+#: Here, below both the reader and the exporter, so neither imports the other.
+SPLITS_FILE = "splits.json"
+
+LIDAR = "LIDAR_TOP"
 
 #: The tables nuscenes-devkit loads (all must exist; only ``map`` must be non-empty).
 TABLE_NAMES: tuple[str, ...] = (
