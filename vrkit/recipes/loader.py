@@ -33,12 +33,11 @@ from vrkit.data.bev import BEVGrid
 from vrkit.errors import ConfigError, PluginError, VrkitError
 from vrkit.nn.precision import resolve_precision
 from vrkit.recipes.recipe import SOURCE, Checkpoint, DataSpec, EvalDataSpec, Experiment, OutputsSpec, PluginRef, Recipe, TrainSpec
-from vrkit.recipes.schema import RECIPE, ROTATION_DELTAS, TRAIN, Context, closest, format_path, key_path, origin_of
+from vrkit.recipes.schema import (OVERRIDE_FILE, RECIPE, ROTATION_DELTAS, TRAIN, Context, closest, format_path, key_path,
+                                  origin_of)
 
 __all__ = ["load_recipe", "read_recipe", "parse_override", "apply_override", "deep_merge", "OVERRIDE_FILE"]
 
-#: What errors name as the "file" of a value set on the command line.
-OVERRIDE_FILE = "--set"
 
 
 
@@ -346,10 +345,12 @@ def _build(cfg: dict, path: Path, ctx: Context, registry: Any, origin: dict[tupl
         for key, s in cfg["synthesizers"].items()
     }
     train = _train_spec(cfg["train"])
+    _check_image_size(train, ctx, ("train", "image_size"))
     _check_stride(model, train, source, targets, ctx, ("train", "image_size"))
     experiments = _build_experiments(cfg, source, targets, synths, data_spec.adapter_for("eval"), ctx)
     for i, exp in enumerate(experiments):
         if exp.train != train:
+            _check_image_size(exp.train, ctx, ("experiments", i, "train", "image_size"))
             _check_stride(model, exp.train, source, targets, ctx, ("experiments", i, "train", "image_size"))
     checkpoint = _checkpoint(cfg["model"]["checkpoint"], ctx)
     weight_files = _weight_files(cfg["model"]["options"] or {}, ctx)
@@ -578,7 +579,8 @@ def _plugin(registry, kind: str, name: str, options: dict, ctx: Context, name_pa
     from vrkit.registry import check_options
 
     try:
-        check_options(cls, {**options, **{a: None for a in runner_args}}, plugin=f"{kind} plugin {name!r}")
+        check_options(cls, {**options, **{a: None for a in runner_args}}, plugin=f"{kind} plugin {name!r}",
+                      supplied=runner_args)
     except ConfigError as err:
         sub = (*options_path, err.key) if err.key else options_path
         raise ConfigError(err.message, file=ctx.file_of(sub), key=format_path(sub)) from err
@@ -762,6 +764,18 @@ def _check_global_batch(trainer: dict, train: TrainSpec, experiments, ctx: Conte
             per_rank_batch(spec.batch_size, trainer)
         except ConfigError as err:
             raise ctx.error(path, err.message) from None
+
+
+def _check_image_size(train: TrainSpec, ctx: Context, size_path: tuple) -> None:
+    """Hold ``train.image_size`` to the cap the rigs' sizes obey: else every prepare stage renders
+    before the train stage's first resize fails to allocate."""
+    from vrkit.rig.camera import image_size_problem
+
+    if train.image_size is not None:
+        w, h = train.image_size
+        problem = image_size_problem(w, h)
+        if problem:
+            raise ctx.error(size_path, f"{w}x{h} is {problem}")
 
 
 def _check_stride(model: PluginRef, train: TrainSpec, source, targets, ctx: Context, size_path: tuple) -> None:

@@ -21,6 +21,7 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
+from vrkit._checks import logits_problem
 from vrkit.data.bev import BEVGrid
 from vrkit.errors import ShapeError
 from vrkit.geometry.transforms import OPENCV_TO_EGO, rotation_z
@@ -149,10 +150,9 @@ def check_output_shape(plugin: Any, grid: BEVGrid | None = None) -> None:
     for cameras in (1, 2):
         with torch.no_grad():
             out = _run(plugin, model, bev_inputs(2, cameras, h, w), f"2 x {cameras} camera(s) of {w}x{h}")
-        expected = [2, *grid.shape]
-        if not isinstance(out, torch.Tensor) or list(out.shape) != expected:
-            found = f"shape {list(out.shape)}" if isinstance(out, torch.Tensor) else f"a {type(out).__name__}"
-            raise fail(_subject(plugin), f"return logits of shape [B, C, X, Y] = {expected} for {cameras} camera(s)", found)
+        problem = logits_problem(out, [2, *grid.shape], values=False)  # values: check_output_dtype
+        if problem is not None:
+            raise fail(_subject(plugin), f"return {problem.expected} for {cameras} camera(s)", problem.found)
 
 
 def check_output_dtype(plugin: Any, grid: BEVGrid | None = None) -> None:
@@ -163,8 +163,9 @@ def check_output_dtype(plugin: Any, grid: BEVGrid | None = None) -> None:
         out = _run(plugin, model, _default_inputs(model), "float32 inputs")
     if not out.is_floating_point() or out.dtype != torch.float32:
         raise fail(_subject(plugin), "return float32 logits for float32 inputs", f"dtype {out.dtype}")
-    if not torch.isfinite(out).all():
-        raise fail(_subject(plugin), "return finite logits", "NaN or infinite values")
+    problem = logits_problem(out, list(out.shape))
+    if problem is not None:
+        raise fail(_subject(plugin), f"return {problem.expected}", problem.found)
 
 
 def check_image_sizes(plugin: Any, grid: BEVGrid | None = None) -> None:
@@ -428,6 +429,26 @@ def check_uses_images(plugin: Any, grid: BEVGrid | None = None) -> None:
         raise fail(_subject(plugin), "use the images (different images change the logits)", "identical logits")
 
 
+def check_uses_every_camera(plugin: Any, grid: BEVGrid | None = None) -> None:
+    """Each camera's image reaches the logits: changing one camera's image alone changes them.
+
+    :func:`check_uses_images` and the extrinsics checks change every camera at once, so a model
+    that reads only the first camera passed them. A model single-camera by design declares this
+    check in ``expected_failed_checks``."""
+    grid = _grid(plugin, grid)
+    model = _make(plugin, grid).eval()
+    images, K, E = _default_inputs(model)
+    other = _default_inputs(model, seed=7)[0]
+    with torch.no_grad():
+        base = _run(plugin, model, (images, K, E), "seeded inputs")
+        for k in range(images.shape[1]):
+            changed = images.clone()
+            changed[:, k] = other[:, k]
+            if not _differs(base, _run(plugin, model, (changed, K, E), f"camera {k}'s image changed")):
+                raise fail(_subject(plugin), f"use every camera's image (changing camera {k}'s alone changes the logits)",
+                           "identical logits")
+
+
 BEV_CHECKS: tuple[Check, ...] = tuple(
     Check(f.__name__, f, "bev_models")
     for f in (
@@ -444,6 +465,7 @@ BEV_CHECKS: tuple[Check, ...] = tuple(
         check_uses_extrinsics,
         check_uses_intrinsics,
         check_uses_images,
+        check_uses_every_camera,
     )
 )
 
