@@ -1,7 +1,7 @@
 """Training-sample cost of BEV labels: what a flipped or re-rasterised sample costs the data loader.
 
 Three ways to get a mirrored training sample of the built-in world (176x96, 100x100 grid):
-- ``mirror``: the runner's fast path, flipping the stored tensors (``vrkit.runner.data.mirror_sample``);
+- ``mirror``: the runner's fast path, flipping the stored tensors (``vrkit.prepared.mirror_sample``);
 - ``rasterize``: the datamodule's path, re-rasterising the mirrored boxes (``BEVFrameDataset``), which
   extrinsic augmentation needs because it rotates the boxes;
 - ``per-box``: the same with the visibility map rasterised one box at a time (the previous code),
@@ -35,7 +35,7 @@ def main() -> None:
     torch.set_num_threads(1)
 
     from vrkit.data import BEVGrid
-    from vrkit.runner.data import PreparedSamples, mirror_sample, pack_frames
+    from vrkit.prepared import PreparedSamples, mirror_sample, pack_frames
     from vrkit.training import BEVFrameDataset, ImageAugmentation
     from vrkit.training import datamodule
     from vrkit_procedural import ProceduralWorld

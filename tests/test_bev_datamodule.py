@@ -158,9 +158,9 @@ def test_toy_world_is_a_conforming_renderable_adapter():
 
 
 def test_the_runners_fast_mirror_equals_the_datamodules_flip():
-    """vrkit.runner.data.mirror_sample flips stored tensors; the datamodule re-rasterises mirrored
+    """vrkit.prepared.mirror_sample flips stored tensors; the datamodule re-rasterises mirrored
     boxes. On a grid symmetric in y both give the same sample, bit for bit."""
-    from vrkit.runner.data import PreparedSamples, mirror_sample, pack_frames
+    from vrkit.prepared import PreparedSamples, mirror_sample, pack_frames
     from vrkit.testing import BoringDataset
 
     grid = BEVGrid(x=(0.0, 24.0), y=(-10.0, 10.0), resolution=0.5)

@@ -56,3 +56,11 @@ def test_the_cycle_finder_finds_one(tmp_path):
     (tmp_path / "a.py").write_text("from pkg.b import x\n")
     (tmp_path / "b.py").write_text("def f():\n    from pkg.a import y\n")
     assert _cycle(tmp_path, "pkg") == ["pkg.a", "pkg.b", "pkg.a"]
+
+
+def test_the_report_reads_the_store_without_the_runner():
+    """The runner writes the report; the report reads finished stages through vrkit.store and
+    vrkit.prepared, below both, so the two packages do not import each other."""
+    for path in (REPO / "vrkit" / "report").glob("*.py"):
+        assert not {m for m in _imports(path, "vrkit") if m == "vrkit.runner" or m.startswith("vrkit.runner.")}, path
+    assert "vrkit.runner" not in " ".join(_imports(REPO / "vrkit" / "store.py", "vrkit") | _imports(REPO / "vrkit" / "prepared.py", "vrkit"))

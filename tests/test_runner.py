@@ -15,7 +15,7 @@ from vrkit.registry import Registry
 from vrkit.runner import OutputError, execute, stage_folders
 from vrkit.runner import stages as stage_mod
 from vrkit.runner.stages import MODEL_FILE, transform_choice
-from vrkit.runner.store import DONE, StageStore
+from vrkit.store import DONE, StageStore
 from vrkit.testing.boring import BoringBEVModel, BoringDataset, BoringSynthesizer
 
 

@@ -17,7 +17,7 @@ from vrkit.recipes import build_plan, load_recipe
 from vrkit.recipes.plan import TRAIN_DATA
 from vrkit.report.figures import IGNORED_GREY
 from vrkit.runner import execute, stage_folders
-from vrkit.runner.data import load_prepared
+from vrkit.prepared import load_prepared
 from vrkit.runner.stages import MODEL_FILE
 from vrkit.testing.boring import BoringBEVModel, BoringDataset
 from vrkit.training import load_weights, read_state_dict
@@ -389,7 +389,7 @@ def test_the_grid_is_part_of_the_prepared_data_key(recipe_file):
 
 def test_train_flip_mirrors_stored_samples_on_a_symmetric_grid(recipe_file, tmp_path):
     from vrkit.runner import stages
-    from vrkit.runner.data import PreparedSamples
+    from vrkit.prepared import PreparedSamples
     from vrkit.training import BEVFrameDataset
 
     out = tmp_path / "out"

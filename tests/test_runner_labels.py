@@ -13,7 +13,7 @@ from vrkit.errors import ConfigError
 from vrkit.recipes import build_plan, load_recipe
 from vrkit.registry import Registry
 from vrkit.runner import execute, stage_folders
-from vrkit.runner.data import PreparedFrames, load_prepared, pack_frames, prepared_labels
+from vrkit.prepared import PreparedFrames, load_prepared, pack_frames, prepared_labels
 from vrkit.testing.boring import BoringBEVModel, BoringDataset
 from vrkit.training import BEVFrameDataset
 from vrkit_nuscenes import NuScenesAdapter, export_nuscenes

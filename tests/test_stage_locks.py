@@ -13,7 +13,7 @@ import pytest
 from vrkit.runner import execute, stage_folders
 from vrkit.runner import stages as stage_mod
 from vrkit import cache as cache_mod
-from vrkit.runner.store import DONE, LOCKS, StageStore
+from vrkit.store import DONE, LOCKS, StageStore
 
 from test_runner import RECIPE, load
 

@@ -272,7 +272,7 @@ def test_paper_recipe_runs_source_and_oracles_on_a_tiny_tree(tmp_path, one_torch
     calibration of the data (not the preset the recipe names the viewpoint with)."""
     from vrkit.recipes import build_plan
     from vrkit.runner import execute, stage_folders
-    from vrkit.runner.data import load_prepared
+    from vrkit.prepared import load_prepared
 
     root = write_carla_tree(tmp_path / "carla", viewpoints=("pitch0", "pitch-4", "height15"), frames=2, size=(32, 24))
     recipe = load_recipe(RECIPE, [

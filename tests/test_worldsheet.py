@@ -188,7 +188,7 @@ def test_the_runner_fits_on_sequences_and_transforms_with_depth(tmp_path, one_to
     gets the renderer's depth (prepared data keeps neither)."""
     from vrkit.recipes import build_plan, load_recipe
     from vrkit.runner import execute, stage_folders
-    from vrkit.runner.data import load_prepared
+    from vrkit.prepared import load_prepared
 
     recipe_file = tmp_path / "ws.yaml"
     recipe_file.write_text("""

@@ -55,8 +55,7 @@ def collect(recipe: Recipe, out: Path, results: Sequence[str | Path] = ()) -> di
     ``results``: ``results.json`` files of other runs (:mod:`vrkit.report.imported`); an
     evaluation the store lacks is taken from them (folder and prepared data None), and
     ``found["imported"]`` counts them per file."""
-    from vrkit.runner import stages_dir
-    from vrkit.runner.store import StageStore
+    from vrkit.store import StageStore, stages_dir
 
     def warn(line: str) -> None:
         print(line, file=sys.stderr)
@@ -135,7 +134,7 @@ def _b64(data: bytes) -> str:
 
 def _bev_examples(recipe: Recipe, found: dict[str, Any], limit: int) -> dict[str, bytes]:
     """Per rig: the input image, the label and each method's prediction, for frames spread over the test set."""
-    from vrkit.runner.data import load_prepared
+    from vrkit.prepared import load_prepared
     from vrkit.training.task import counted_cells
 
     by_rig: dict[str, list] = {}

@@ -5,7 +5,7 @@ business (:mod:`vrkit.runner.executors`); what is computed, reused and reported 
 the same for every executor.
 
 Each stage's output is a folder ``<out>/stages/<kind>/<slug>-<key>/`` (see
-:mod:`vrkit.runner.store`) written atomically with a ``done.json`` marker last. A stage whose
+:mod:`vrkit.store`) written atomically with a ``done.json`` marker last. A stage whose
 key already has a finished folder is reused, so a second run of the same recipe only rewrites
 the report, an interrupted run resumes at the first unfinished stage, and changing one recipe
 section reruns exactly the stages whose keys change (the plan's keys hash every input). Two runs
@@ -39,12 +39,11 @@ from vrkit.runner.ddp import compute_in_processes, stage_processes
 from vrkit.runner.executors import CHECKS, Executor, RunState, make_executor
 from vrkit.runner.parallel import usable_cpus
 from vrkit.runner.progress import Progress, format_seconds
-from vrkit.runner.store import LOCKS, OutputError, StageStore, os_error
+from vrkit.store import LOCKS, STAGES_DIR, OutputError, StageStore, os_error, stages_dir
 from vrkit.runner.stages import RUNNERS, StageContext
 
 __all__ = ["execute", "StageStore", "OutputError", "stage_folders", "RunSummary", "check_run_folder"]
 
-STAGES_DIR = "stages"
 
 
 class RunSummary(dict):
@@ -52,12 +51,6 @@ class RunSummary(dict):
 
     def __int__(self) -> int:
         return 0
-
-
-def stages_dir(recipe: Recipe | None, out_dir: str | os.PathLike) -> Path:
-    """Where a run's stage outputs live: the recipe's ``outputs.stages``, else ``<out_dir>/stages``."""
-    shared = getattr(getattr(recipe, "outputs", None), "stages", None)
-    return Path(shared) if shared is not None else Path(out_dir) / STAGES_DIR
 
 
 def stage_folders(plan: Plan, out_dir: str | os.PathLike, recipe: Recipe | None = None) -> dict[str, Path | None]:
@@ -432,7 +425,7 @@ def _write_log(out: Path, stage: Stage, err: BaseException) -> str:
     import traceback
 
     from vrkit.cache import atomic_write_text
-    from vrkit.runner.store import slug
+    from vrkit.store import slug
 
     log = out / LOGS_DIR / f"{stage.kind}-{slug(stage.id)}.log"
     text = "".join(traceback.format_exception(type(err), err, err.__traceback__))

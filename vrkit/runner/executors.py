@@ -2,7 +2,7 @@
 
 :func:`vrkit.runner.execute` decides what to compute (the plan less what the store holds) and
 writes the report; an executor decides where each stage runs. Both executors compute a stage the
-same way, through :meth:`~vrkit.runner.store.StageStore.run` (its lock, its atomic commit) and
+same way, through :meth:`~vrkit.store.StageStore.run` (its lock, its atomic commit) and
 :func:`vrkit.runner._compute`, so a stage's key, seed, inputs and outputs do not depend on which one
 ran it, and neither the plan nor the store knows.
 

@@ -10,7 +10,7 @@ worker gets an equal share of the CPU threads unless ``OMP_NUM_THREADS`` says ot
 
 Results do not depend on this: a stage's key, seed and inputs are the same however it is
 scheduled. (Float sums over a different number of threads may round differently, as they do on
-another machine.) Workers compute through the same :class:`~vrkit.runner.store.StageStore` and
+another machine.) Workers compute through the same :class:`~vrkit.store.StageStore` and
 its locks, so they also share work with other runs of the recipe. When a stage fails, no further
 stage starts; the ones running finish and are kept (a rerun resumes after them), and then the
 first failure is raised. A worker dies with the run: killing the run kills its stages too.
@@ -199,7 +199,7 @@ def compute_in_worker(recipe: Recipe, stage: Stage, deps: dict[str, Path], stage
 
     from vrkit.runner import _compute
     from vrkit.runner.progress import Progress
-    from vrkit.runner.store import StageStore
+    from vrkit.store import StageStore
 
     progress = Progress([stage.kind], quiet=quiet)
     progress.task(stage.id)  # in-stage updates name the stage: several are running

@@ -2,7 +2,7 @@
 returns a small JSON-able summary that goes into the stage's ``done.json``.
 
 - prepare: adapter frames of one split and rig, labelled by the adapter's label definition ->
-  ``frames.pt`` (see :mod:`vrkit.runner.data`).
+  ``frames.pt`` (see :mod:`vrkit.prepared`).
 - fit: a synthesizer with ``requires_fit`` trained on the source training frames -> ``synthesizer.pt``.
 - transform: a fraction of the source training frames re-rendered to the target rig(s) ->
   ``frames.pt`` of the transformed frames only (``source_index`` says which source frames they
@@ -30,7 +30,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from vrkit.errors import ConfigError, DataError, PluginFailure, UnsupportedRigError
 from vrkit.recipes import SOURCE, Recipe, Stage
-from vrkit.runner.data import (
+from vrkit.prepared import (
     PreparedFrames,
     PreparedSamples,
     load_prepared,

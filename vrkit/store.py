@@ -43,7 +43,7 @@ from typing import Any, Callable, Iterator
 from vrkit.cache import atomic_write_text, file_lock, file_sha256
 from vrkit.errors import VrkitError
 
-__all__ = ["StageStore", "OutputError", "DONE", "slug"]
+__all__ = ["StageStore", "OutputError", "DONE", "slug", "stages_dir", "STAGES_DIR"]
 
 DONE = "done.json"
 #: Lock files, one per stage key; kept (empty but for the holder's pid), because removing one that
@@ -55,6 +55,16 @@ _counter = itertools.count()
 
 class OutputError(VrkitError, OSError):
     """The output folder cannot be written (permissions, a full disk, a file in the way)."""
+
+
+#: The stage store's folder inside a run folder, unless the recipe's ``outputs.stages`` names another.
+STAGES_DIR = "stages"
+
+
+def stages_dir(recipe: Any, out_dir: str | os.PathLike) -> Path:
+    """Where a run's stage outputs live: the recipe's ``outputs.stages``, else ``<out_dir>/stages``."""
+    shared = getattr(getattr(recipe, "outputs", None), "stages", None)
+    return Path(shared) if shared is not None else Path(out_dir) / STAGES_DIR
 
 
 def slug(stage_id: str) -> str:
