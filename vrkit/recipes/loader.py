@@ -448,11 +448,17 @@ def _evaluation_only(cfg: dict, experiments: list, checkpoint: Checkpoint | None
     if not keep:
         raise ctx.error(("train", "max_steps"), "0 steps evaluates model.checkpoint, but every experiment must train; "
                         "add a source experiment or give steps")
+    left_out = {e.name for e in skipped}
+    for i, exp in enumerate(experiments):
+        if exp.kind == "preview" and exp.model_of in left_out:
+            raise ctx.error(("experiments", i, "model_of"), f"0 steps evaluates model.checkpoint, so experiment "
+                            f"{exp.model_of!r} trains no model to preview; give it steps with its train.max_steps")
     return keep, tuple(e.name for e in skipped)
 
 
-#: Experiment kinds whose model can be the checkpoint as it is (no training of their own).
-_EVALUATES_A_CHECKPOINT = ("source", "source_star")
+#: Experiment kinds whose model can be the checkpoint as it is (no training of their own); a preview
+#: of a source model previews the checkpoint as it is.
+_EVALUATES_A_CHECKPOINT = ("source", "source_star", "preview")
 
 
 def _own_steps(cfg: dict, i: int) -> bool:
@@ -587,6 +593,8 @@ def _plugin(registry, kind: str, name: str, options: dict, ctx: Context, name_pa
 def _default_name(e: dict) -> str:
     if e["kind"] == "nvs":
         return f"nvs_{e['synthesizer']}" + ("_multi" if e["multi_rig"] else "")
+    if e["kind"] == "preview":
+        return f"preview_{e['synthesizer']}" + (f"_{e['model_of']}" if e["model_of"] else "")
     return e["kind"]
 
 
@@ -603,7 +611,7 @@ def _build_experiments(cfg: dict, source, targets: list, synths: dict, adapter: 
     for i, e in enumerate(cfg["experiments"]):
         where = ("experiments", i)
         kind = e["kind"]
-        if kind == "nvs":
+        if kind in ("nvs", "preview"):
             if e["synthesizer"] is None:
                 if len(synths) != 1:
                     raise ctx.error((*where, "synthesizer"), "missing required key; expected one of the keys of "
@@ -623,9 +631,9 @@ def _build_experiments(cfg: dict, source, targets: list, synths: dict, adapter: 
                     hint = f"did you mean {best!r}? " if best else ""
                     raise ctx.error((*where, "targets", j), f"unknown target rig {t!r}; {hint}targets: {', '.join(names) or '(none)'}")
             chosen = tuple(dict.fromkeys(e["targets"]))
-        if kind in ("source_star", "nvs", "oracle") and not chosen:
+        if kind in ("source_star", "nvs", "oracle", "preview") and not chosen:
             raise ctx.error((*where, "kind"), f"a {kind} experiment needs at least one target rig; add rigs.targets or rigs.sweeps")
-        if kind in ("nvs", "source_star"):  # both map camera k of the source rig to camera k of the target
+        if kind in ("nvs", "source_star", "preview"):  # each maps camera k of the source rig to camera k of the target
             for t in chosen:
                 rig = targets[names.index(t)]
                 if rig.camera_names != source.camera_names:
@@ -643,6 +651,16 @@ def _build_experiments(cfg: dict, source, targets: list, synths: dict, adapter: 
         if kind == "nvs":
             if len(set(e["fractions"])) != len(e["fractions"]):
                 raise ctx.error((*where, "fractions"), f"duplicate fractions in {e['fractions']}")
+        measure = False
+        if kind == "preview":
+            renders = adapter.cls is not None and (getattr(adapter.cls, "renders_any_rig", False)
+                                                   or getattr(adapter.cls, "serves_named_rigs", False))
+            if e["measure"] is None:
+                e["measure"] = bool(renders)
+            elif e["measure"] and not renders:
+                raise ctx.error((*where, "measure"), f"measuring needs each target rig's own test frames, and the data "
+                                f"adapter {adapter.name!r} serves only its recorded rig; set measure: false")
+            measure = bool(e["measure"])
         own = {k: TRAIN.fields[k].spec.check(v, ctx, (*where, "train", k)) if v is not None else None
                for k, v in e["train"].items()}
         e["train"] = own
@@ -660,8 +678,50 @@ def _build_experiments(cfg: dict, source, targets: list, synths: dict, adapter: 
         out.append(Experiment(
             kind=kind, name=name, targets=chosen, synthesizer=e.get("synthesizer"),
             fractions=tuple(e.get("fractions") or ()), multi_rig=bool(e.get("multi_rig", False)), bounds=bounds,
-            train=train,
+            train=train, model_of=e.get("model_of"), measure=measure,
         ))
+    return _resolve_model_of(cfg, out, ctx)
+
+
+def _resolve_model_of(cfg: dict, experiments: list[Experiment], ctx: Context) -> list[Experiment]:
+    """Check each preview's ``model_of`` (and default it to the recipe's source experiment).
+
+    A preview predicts what a model trained on source-rig data scores on a target, so the model
+    must be one of those (source, extrinsic_aug, nvs); an nvs experiment's model must exist for
+    every previewed target and be one model per target (one fraction).
+    """
+    import dataclasses
+
+    from vrkit.recipes.schema import PREVIEWABLE_KINDS
+
+    by_name = {e.name: e for e in experiments}
+    sources = [e.name for e in experiments if e.kind == "source"]
+    out = []
+    for i, exp in enumerate(experiments):
+        if exp.kind != "preview":
+            out.append(exp)
+            continue
+        where = ("experiments", i, "model_of")
+        name = exp.model_of or (sources[0] if sources else None)
+        if name is not None:
+            model = by_name.get(name)
+            if model is None:
+                best = closest(name, list(by_name))
+                hint = f"did you mean {best!r}? " if best else ""
+                raise ctx.error(where, f"unknown experiment {name!r}; {hint}expected the name of a "
+                                f"{', '.join(PREVIEWABLE_KINDS)} experiment of this recipe")
+            if model.kind not in PREVIEWABLE_KINDS:
+                raise ctx.error(where, f"experiment {name!r} is a {model.kind} experiment; a preview predicts the IoU of a "
+                                f"model trained on source-rig data: expected a {', '.join(PREVIEWABLE_KINDS)} experiment")
+            if model.kind == "nvs" and len(model.fractions) != 1:
+                raise ctx.error(where, f"nvs experiment {name!r} trains at {len(model.fractions)} fractions "
+                                f"{list(model.fractions)}; expected one model to preview: give it one fraction")
+            missing = [t for t in exp.targets if t not in model.targets]
+            if model.kind == "nvs" and missing:
+                raise ctx.error(where, f"nvs experiment {name!r} has no model for target(s) {', '.join(missing)}; "
+                                f"preview only its targets {', '.join(model.targets)}")
+            cfg["experiments"][i]["model_of"] = name
+        out.append(dataclasses.replace(exp, model_of=name))
     return out
 
 

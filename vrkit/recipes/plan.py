@@ -44,7 +44,7 @@ from vrkit.cache import stable_hash
 from vrkit.errors import ConfigError
 from vrkit.recipes.recipe import SOURCE, Experiment, Recipe
 
-__all__ = ["Stage", "Plan", "build_plan", "STAGE_KINDS", "PLAN_FORMAT", "TRAIN_DATA"]
+__all__ = ["Stage", "Plan", "build_plan", "STAGE_KINDS", "PLAN_FORMAT", "TRAIN_DATA", "PREVIEW"]
 
 STAGE_KINDS = ("prepare", "fit", "transform", "train", "evaluate", "report")
 
@@ -54,6 +54,11 @@ TRAIN_DATA = "source@train_data"
 
 #: Bumped when the meaning of a stage's inputs changes, so old outputs are not reused.
 PLAN_FORMAT = 1
+
+#: The last part of a preview transform's stage id (``transform/homography/pitch+4/preview``).
+PREVIEW = "preview"
+#: In a preview evaluation's inputs: bumped when how it scores (the covered cells) changes.
+PREVIEW_FORMAT = 1
 
 
 @dataclass(frozen=True)
@@ -254,6 +259,9 @@ class _Builder:
         self.code = _code_version()
         self.seed = recipe.seeds[0]
         self.tag = ""  # the seed's stage id suffix, when there are several
+        #: (experiment, target label or None for one model of every rig, seed) -> train stage id,
+        #: so that a preview finds the model of the experiment it previews.
+        self.models: dict[tuple[str, str | None, int], str] = {}
 
     def for_seed(self, seed: int) -> None:
         """Plan the following stages for ``seed``."""
@@ -343,13 +351,20 @@ class _Builder:
         return self.add(stage_id + self.tag, "train", deps, inputs, {**info, "seed": self.seed})
 
     def evaluate(self, stage_id: str, model: str, label: str, exp: Experiment, *, calibration: str | None = None,
-                 fraction: float | None = None, domain: str | None = None, role: str = "test") -> str:
-        """Evaluate ``model`` on rig ``label``'s ``role`` split (``test``, or ``val`` for choices)."""
+                 fraction: float | None = None, domain: str | None = None, role: str = "test",
+                 labels: dict | None = None) -> str:
+        """Evaluate ``model`` on rig ``label``'s ``role`` split (``test``, or ``val`` for choices).
+
+        ``labels`` overrides the info labels (a preview's own source model reports as ``source``)."""
         r = self.recipe
         inputs = {"calibration": None if calibration is None else _cameras(r.rig(calibration)),
                   "min_visibility": r.min_visibility}
         info = {"experiment": exp.name, "kind": exp.kind, "rig": TRAIN_DATA if domain == "train" else label,
                 "deltas": r.deltas(label), "fraction": fraction, "model": model, "seed": self.seed, "split": role}
+        if labels:
+            info.update(labels)
+            if "method" in labels:
+                info["kind"] = "source"
         return self.add(stage_id + self.tag, "evaluate", (model, self.prepare(label, role, domain)), inputs, info)
 
     def nvs_evaluations(self, exp: Experiment, model: str, label: str, fraction: float) -> list[str]:
@@ -373,6 +388,7 @@ class _Builder:
         if exp.kind in ("source", "source_star"):
             deps = [source_train] if source_train else []
             model = self.train(f"train/{exp.name}", exp, deps, {"mode": "source"}, info)
+            self.models[(exp.name, None, self.seed)] = model
             if exp.kind == "source":
                 if self.recipe.data.cross_domain:  # the same model on its own kind of data: the domain gap
                     evals.append(self.evaluate(f"evaluate/{exp.name}/{TRAIN_DATA}", model, SOURCE, exp, domain="train"))
@@ -384,6 +400,7 @@ class _Builder:
         elif exp.kind == "extrinsic_aug":
             bounds = {k: list(v) for k, v in (exp.bounds or {}).items()}
             model = self.train(f"train/{exp.name}", exp, [source_train], {"mode": "extrinsic_aug", "bounds": bounds}, info)
+            self.models[(exp.name, None, self.seed)] = model
             for label in (SOURCE, *exp.targets):
                 evals.append(self.evaluate(f"evaluate/{exp.name}/{label}", model, label, exp))
         elif exp.kind == "oracle":
@@ -399,6 +416,7 @@ class _Builder:
                     data = self.transform(synth, exp.targets, fraction, group)
                     model = self.train(f"train/{exp.name}/{fraction:g}", exp, [source_train, data],
                                        {"mode": "nvs", "fraction": fraction}, {**info, "fraction": fraction})
+                    self.models[(exp.name, None, self.seed)] = model
                     # One model for every rig: the source rig too, where it must not have lost accuracy.
                     for label in (SOURCE, *exp.targets):
                         evals.extend(self.nvs_evaluations(exp, model, label, fraction))
@@ -408,9 +426,80 @@ class _Builder:
                         model = self.train(f"train/{exp.name}/{label}/{fraction:g}", exp, [source_train, data],
                                            {"mode": "nvs", "fraction": fraction},
                                            {**info, "rig": label, "fraction": fraction})
+                        self.models[(exp.name, label, self.seed)] = model
                         evals.extend(self.nvs_evaluations(exp, model, label, fraction))
+        elif exp.kind == "preview":
+            evals.extend(self.preview(exp))
         else:  # the schema refuses other kinds; this guards additions to EXPERIMENT_KINDS
             raise ConfigError(f"no plan for experiment kind {exp.kind!r}", key=f"experiments.{exp.name}")
+        return evals
+
+
+    # -- previews ---------------------------------------------------------------------------
+
+    def preview_transform(self, synth: str, label: str) -> str:
+        """The source rig's test split re-rendered into rig ``label``, every frame, labels unchanged."""
+        r = self.recipe
+        deps = [self.prepare(SOURCE, "test")]
+        fitted = self.fit(synth)
+        if fitted:
+            deps.append(fitted)
+        return self.add(
+            f"transform/{synth}/{label}/{PREVIEW}{self.tag}",
+            "transform",
+            deps,
+            {"synthesizer": r.synthesizers[synth], "targets": [_cameras(r.rig(label))], "split": "test",
+             "seed": self.seed},
+            {"synthesizer": synth, "targets": [label], "fraction": 1.0, "seed": self.seed, "preview": True},
+        )
+
+    def preview(self, exp: Experiment) -> list[str]:
+        """A preview's stages: its model's prediction on each target (from the source test split
+        re-rendered there), the model on the source rig, and with ``measure`` on each target's own
+        frames. The model's own evaluations are those of the experiment it previews (the same
+        keys), so nothing is evaluated twice."""
+        r = self.recipe
+        if exp.model_of is None:  # a source model of the preview's own (or model.checkpoint as it is)
+            trains = exp.train.max_steps > 0
+            deps = [self.prepare(SOURCE, "train")] if trains else []
+            info = {"experiment": exp.name, "kind": "source", "method": "source"}
+            single = self.train(f"train/{exp.name}", exp, deps, {"mode": "source"}, info)
+            model_exp = exp
+            model_for = lambda label: single  # noqa: E731
+        else:
+            model_exp = r.experiment(exp.model_of)
+            per_target = model_exp.kind == "nvs" and not model_exp.multi_rig
+            model_for = lambda label: self.models[(model_exp.name, label if per_target else None, self.seed)]  # noqa: E731
+        labelled = {"method": "source"} if exp.model_of is None else {}
+        fraction = model_exp.fractions[0] if model_exp.kind == "nvs" else None
+
+        def measured_id(label: str) -> str:
+            # The previewed experiment's own ids (the stages are that experiment's, by key); a
+            # preview's own model gets ids apart from the predictions'.
+            base = f"evaluate/{exp.name}/measured/{label}" if exp.model_of is None else f"evaluate/{model_exp.name}/{label}"
+            return f"{base}/{fraction:g}" if fraction is not None else base
+
+        evals = []
+        # The model on its own rig: the point every prediction starts from (a per-target nvs model
+        # has no source-rig evaluation of its own).
+        source_eval = None
+        if not (model_exp.kind == "nvs" and not model_exp.multi_rig):
+            model = model_for(SOURCE)
+            source_eval = self.evaluate(measured_id(SOURCE), model, SOURCE, model_exp, fraction=fraction, labels=labelled)
+            evals.append(source_eval)
+        for label in exp.targets:
+            model = model_for(label)
+            measured = None
+            if exp.measure:
+                measured = self.evaluate(measured_id(label), model, label, model_exp, fraction=fraction, labels=labelled)
+                evals.append(measured)
+            data = self.preview_transform(exp.synthesizer, label)
+            inputs = {"calibration": None, "min_visibility": r.min_visibility, "preview": PREVIEW_FORMAT}
+            info = {"experiment": exp.name, "kind": "preview", "rig": label, "deltas": r.deltas(label),
+                    "fraction": None, "model": model, "seed": self.seed, "split": "test",
+                    "synthesizer": exp.synthesizer, "model_of": model_exp.name if exp.model_of else None,
+                    "model_experiment": model_exp.name, "measured": measured, "source_eval": source_eval}
+            evals.append(self.add(f"evaluate/{exp.name}/{label}{self.tag}", "evaluate", (model, data), inputs, info))
         return evals
 
 
@@ -426,7 +515,8 @@ def build_plan(recipe: Recipe) -> Plan:
     evals: list[str] = []
     for seed in recipe.seeds:
         b.for_seed(seed)
-        for exp in recipe.experiments:
+        # Previews last: they reuse the models (and evaluations) of the experiments they preview.
+        for exp in sorted(recipe.experiments, key=lambda e: e.kind == "preview"):
             evals.extend(b.experiment(exp))
     outputs = recipe.outputs.to_dict()
     b.add(

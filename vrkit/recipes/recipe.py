@@ -133,6 +133,9 @@ class Experiment:
         multi_rig: one model for all targets (nvs only).
         bounds: ``{axis: (min, max)}`` radians of random rotation (extrinsic_aug only).
         train: the effective training settings (the recipe's, with this experiment's overrides).
+        model_of: the experiment whose model a preview predicts the IoU of; None: a source model
+            (preview only).
+        measure: a preview also evaluates its model on each target's own frames (preview only).
     """
 
     kind: str
@@ -143,9 +146,12 @@ class Experiment:
     multi_rig: bool = False
     bounds: dict[str, tuple[float, float]] | None = None
     train: "TrainSpec | None" = None
+    model_of: str | None = None
+    measure: bool = False
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        extra = {"model_of": self.model_of, "measure": self.measure} if self.kind == "preview" else {}
+        return {**extra,
             "kind": self.kind,
             "name": self.name,
             "targets": list(self.targets),

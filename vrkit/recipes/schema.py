@@ -46,6 +46,7 @@ __all__ = [
     "Tagged",
     "RECIPE",
     "EXPERIMENT_KINDS",
+    "PREVIEWABLE_KINDS",
     "DELTA_NAMES",
     "ROTATION_DELTAS",
     "format_path",
@@ -59,7 +60,9 @@ Path = tuple  # a key path: ("experiments", 2, "fractions")
 #: Rig perturbation names (DESIGN.md): angles in degrees, offsets in metres in recipes.
 DELTA_NAMES = ("yaw", "pitch", "roll", "height", "depth", "lateral")
 ROTATION_DELTAS = ("yaw", "pitch", "roll")
-EXPERIMENT_KINDS = ("source", "source_star", "extrinsic_aug", "nvs", "oracle")
+EXPERIMENT_KINDS = ("source", "source_star", "extrinsic_aug", "nvs", "oracle", "preview")
+#: Experiment kinds a preview can predict the IoU of (``model_of``): models that train on source-rig data only.
+PREVIEWABLE_KINDS = ("source", "extrinsic_aug", "nvs")
 
 #: Names that end up in stage ids and output paths.
 SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+\-@]*$")
@@ -513,6 +516,33 @@ EXPERIMENTS = Tagged(
             help="train on source frames partly re-rendered to the target rig by a view synthesizer",
         ),
         "oracle": Section(dict(_common), help="train on frames rendered from each target rig (renderable data only)"),
+        "preview": Section(
+            {
+                **_common,
+                "synthesizer": Field(
+                    Str(), None, "a key of `synthesizers` that re-renders the source test split into each target rig; "
+                    "default: the only one when exactly one is defined"
+                ),
+                "model_of": Field(
+                    Str(safe=True),
+                    None,
+                    "the experiment whose model is previewed (a source, extrinsic_aug or nvs experiment of one "
+                    "fraction, e.g. nvs_worldsheet: the IoU a fine-tuned model would reach); default: the recipe's "
+                    "source experiment, or without one a source model of the preview's own (model.checkpoint as it "
+                    "is with train.max_steps: 0)",
+                ),
+                "measure": Field(
+                    Bool(),
+                    None,
+                    "also evaluate the model on each target's own test frames and report the error of the "
+                    "prediction; default: true where the evaluation data renders the target rigs, false otherwise "
+                    "(then no target-rig data is read at all)",
+                ),
+            },
+            help="predict a model's IoU on each target rig from source-rig data alone: the source test split "
+                 "re-rendered into the target by a view synthesizer, labels unchanged, scored on all cells and on "
+                 "the cells the synthesized views cover",
+        ),
     },
 )
 

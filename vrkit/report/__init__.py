@@ -30,6 +30,7 @@ from vrkit.recipes.plan import TRAIN_DATA
 from vrkit.recipes.schema import DELTA_NAMES
 from vrkit.report.figures import bev_picture, camera_picture, delta_plot, example_row, png
 from vrkit.report.imported import agrees, read_results
+from vrkit.report.preview import PREVIEW_KIND, preview_markdown, preview_rows, preview_series, summarize_previews
 from vrkit.report.stats import ALPHA, FAMILY_METHOD, INTERVAL_METHOD, TEST_METHOD, holm, paired_test
 from vrkit.report.tables import (
     VAL_BEST,
@@ -143,7 +144,9 @@ def _bev_examples(recipe: Recipe, found: dict[str, Any], limit: int) -> dict[str
     for stage, folder, metrics, prep in found["evaluate"]:
         # one picture per method: the first seed's model on the test frames
         # (imported results have no folder, so no pictures)
-        if folder is not None and stage.info.get("split", "test") == "test" and stage.info.get("seed", first_seed) == first_seed:
+        # (a preview's frames are synthesized, not the rig's: its pictures are the NVS examples)
+        if folder is not None and stage.info.get("split", "test") == "test" and stage.info.get("seed", first_seed) == first_seed \
+                and stage.info.get("kind") != PREVIEW_KIND:
             by_rig.setdefault(stage.info["rig"], []).append((stage, folder, prep))
     pictures: dict[str, bytes] = {}
     for rig, evals in by_rig.items():
@@ -210,7 +213,11 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
     out = Path(out)
     found = collect(recipe, out, results)
     rig_order = [TRAIN_DATA, SOURCE, *recipe.target_names] if recipe.data.cross_domain else [SOURCE, *recipe.target_names]
-    rows = make_rows([({**s.info, "key": s.key}, m) for s, _, m, _ in found["evaluate"]], rig_order)
+    # Previews are predictions, not methods: their own section, not the main table, gaps and tests.
+    rows = make_rows([({**s.info, "key": s.key}, m) for s, _, m, _ in found["evaluate"] if s.info.get("kind") != PREVIEW_KIND],
+                     rig_order)
+    previews = preview_rows([(s, m) for s, _, m, _ in found["evaluate"]])
+    preview_study = summarize_previews(previews, recipe.target_names)
     study = summarize_study(recipe, rows)
     summary = study["summary"]
     trains = {k: {"seconds": v.get("seconds"), **(v.get("summary") or {})} for k, v in found["train"].items()}
@@ -231,9 +238,14 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
         "min_visibility": recipe.min_visibility,
         "model": model_summary(recipe),
     }
-    _write(out / "results.csv", rows_to_csv([*rows, *summary]))
+    _write(out / "results.csv", rows_to_csv([*rows, *summary, *previews, *preview_study["cells"]]))
     _write(out / "results.json", rows_to_json(rows, {**meta, "summary": clean_rows(summary), "mean_gap": study["mean_gap"],
                                                      "total_gap": study["total_gap"],
+                                                     "preview": {"rows": clean_rows(previews),
+                                                                 "summary": clean_rows(preview_study["cells"]),
+                                                                 "overall": preview_study["overall"],
+                                                                 "scores": {"predicted": "all cells",
+                                                                            "predicted_covered": "covered cells"}},
                                                      "fraction_choice": study["fraction_choice_list"],
                                                      "comparisons": study["comparisons"]}))
 
@@ -245,6 +257,13 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
         for d in moving:
             plots[d] = delta_plot(d, plot_series(shown, d), title=f"{recipe.name}: IoU against {d}{bars}")
             _write(out / "plots" / f"iou_vs_{d}.png", plots[d])
+    if recipe.outputs.plots and preview_study["cells"]:
+        bars = " (bars: 95% interval over seeds)" if len(recipe.seeds) > 1 else ""
+        for d in [d for d in DELTA_NAMES if any(abs(c[d]) > 1e-12 for c in preview_study["cells"])]:
+            series = preview_series(preview_study["cells"], d)
+            if series:
+                plots[f"preview_{d}"] = delta_plot(d, series, title=f"{recipe.name}: predicted and measured IoU against {d}{bars}")
+                _write(out / "plots" / f"preview_vs_{d}.png", plots[f"preview_{d}"])
     examples = _bev_examples(recipe, found, int(recipe.outputs.examples))
     for rig, data in examples.items():
         _write(out / "examples" / f"bev_{rig}.png", data)
@@ -258,6 +277,7 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
               "fractions": markdown_table(study["fraction_rows"], rig_order) if study["fraction_rows"] else "",
               "choice": _choice_table(study["fraction_choice"]),
               "comparisons": _comparison_table(study["comparisons"])}
+    tables["preview"] = preview_markdown(preview_study, recipe.seeds)
     md = _markdown(recipe, rows, tables, meta, plots, examples, nvs)
     _write(out / "report.md", md)
     if recipe.outputs.html:
@@ -463,6 +483,7 @@ def _markdown(recipe, rows, tables, meta, plots, examples, nvs) -> str:
              "Dataset-level IoU (logits > 0) on the test split, per rig. In parentheses: the share of the "
              "source-to-oracle gap the method recovers on that rig, (IoU - IoU_source) / (IoU_oracle - IoU_source)."
              + _visibility_note(recipe) + _seeds_note(recipe, bool(meta["missing"])), "", _model_line(meta), "", tables["main"], ""]
+    lines += tables.get("preview") or []
     lines += _statistics_lines(recipe, tables)
     if meta["missing"]:
         lines += [f"Not run yet: {', '.join(meta['missing'])}", ""]
@@ -470,7 +491,7 @@ def _markdown(recipe, rows, tables, meta, plots, examples, nvs) -> str:
     lines += _domain_lines(meta)
     lines += ["## Training", "", *_train_lines(meta), ""]
     if plots:
-        lines += ["## Plots", ""] + [f"![IoU against {d}](plots/iou_vs_{d}.png)" for d in plots] + [""]
+        lines += ["## Plots", ""] + [_plot_link(d) for d in plots] + [""]
     if examples:
         lines += [f"## Examples: input, label, predictions ({_example_legend(recipe)})", ""]
         lines += [f"![{r}](examples/bev_{r}.png)" for r in examples] + [""]
@@ -479,6 +500,13 @@ def _markdown(recipe, rows, tables, meta, plots, examples, nvs) -> str:
         lines += [f"![{n}](examples/nvs_{n}.png)" for n in nvs] + [""]
     lines += ["Full results: `results.csv`, `results.json`."]
     return "\n".join(lines) + "\n"
+
+
+def _plot_link(name: str) -> str:
+    if name.startswith("preview_"):
+        d = name[len("preview_"):]
+        return f"![predicted and measured IoU against {d}](plots/preview_vs_{d}.png)"
+    return f"![IoU against {name}](plots/iou_vs_{name}.png)"
 
 
 def _imported_lines(meta) -> list[str]:
@@ -512,7 +540,7 @@ def _html(recipe, tables, rows, meta, plots, examples, nvs) -> str:
         f"<p>{html.escape(_model_line(meta)).replace('`', '')}</p>",
         _md_table_to_html(tables["main"]),
     ]
-    for line in _statistics_lines(recipe, tables):
+    for line in [*(tables.get("preview") or []), *_statistics_lines(recipe, tables)]:
         if line.startswith("|"):
             parts.append(_md_table_to_html(line))
         elif line.startswith("## "):
@@ -528,7 +556,7 @@ def _html(recipe, tables, rows, meta, plots, examples, nvs) -> str:
         parts.append("<h2>Domain gap</h2>" + "".join(f"<p>{html.escape(l).replace('**', '')}</p>" for l in domain[2:] if l))
     parts.append("<h2>Training</h2><ul>" + "".join(f"<li>{html.escape(l[2:])}</li>" for l in _train_lines(meta)) + "</ul>")
     if plots:
-        parts.append("<h2>Plots</h2>" + "".join(f"<img alt='IoU against {d}' src='{_b64(b)}'>" for d, b in plots.items()))
+        parts.append("<h2>Plots</h2>" + "".join(f"<img alt='{html.escape(d)}' src='{_b64(b)}'>" for d, b in plots.items()))
     if examples:
         parts.append(f"<h2>Examples</h2><p>Input, label, predictions ({html.escape(_example_legend(recipe))}).</p>")
         parts += [f"<h3>{html.escape(r)}</h3><img alt='{html.escape(r)}' src='{_b64(b)}'>" for r, b in examples.items()]

@@ -68,7 +68,8 @@ def make_rows(evaluations: Sequence[tuple[Mapping[str, Any], Mapping[str, Any]]]
             "split": info.get("split", "test"),
             "experiment": info["experiment"],
             "kind": info["kind"],
-            "method": method_name(info["experiment"], info["kind"], info.get("fraction")),
+            # A preview's own source model reports as the source model it is.
+            "method": info.get("method") or method_name(info["experiment"], info["kind"], info.get("fraction")),
             "fraction": info.get("fraction"),
             "rig": info["rig"],
         }

@@ -603,10 +603,219 @@ def example_indices(n: int, count: int) -> list[int]:
     return sorted({int(round(v)) for v in np.linspace(0, n - 1, min(count, n))})
 
 
+# -- preview -----------------------------------------------------------------------------------
+#
+# A preview predicts a model's IoU on a target rig from source-rig data alone: the source test
+# split re-rendered into the target by a view synthesizer is a labelled target-rig test set,
+# because BEV labels live in the ego frame and do not move with the cameras.
+
+#: Heights (metres above the ground) of the points of a cell's column that must be shown for the
+#: cell to count as covered: the ground and the body of a car standing on it (a car is about
+#: 1.5 m tall). A cell whose content the synthesized views leave in a hole cannot be predicted
+#: from them, whatever the model.
+COVER_HEIGHTS = (0.0, 0.75, 1.5)
+
+
+def covered_cells(valid: torch.Tensor | None, intrinsics: torch.Tensor, extrinsics: torch.Tensor, grid,
+                  image_size: tuple[int, int], heights: tuple[float, ...] = COVER_HEIGHTS) -> torch.Tensor:
+    """The BEV cells the synthesized views cover, ``[F, X, Y]`` bool.
+
+    A point of a cell's column (its centre at each of ``heights``) is a *hole* when it projects
+    inside some camera's image but onto no valid pixel of any camera; a cell is covered unless
+    one of its points is a hole. Cells outside every camera's view are covered: the true target
+    views do not show them either, so scoring them is the same on both.
+
+    Shapes: ``valid`` ``[F, N, 1, H, W]`` bool (None: every pixel valid), ``intrinsics``
+    ``[F, N, 3, 3]``, ``extrinsics`` ``[F, N, 4, 4]`` sensor_to_ego; ``image_size`` ``(W, H)``.
+
+    Example:
+        >>> from vrkit.data.bev import BEVGrid
+        >>> g = BEVGrid(x=(0.0, 4.0), y=(-2.0, 2.0), resolution=1.0, classes={"v": ["vehicle.*"]})
+        >>> K = torch.tensor([[[[10.0, 0, 8], [0, 10, 4], [0, 0, 1]]]])
+        >>> covered_cells(None, K, torch.eye(4)[None, None], g, (16, 8)).shape
+        torch.Size([1, 4, 4])
+    """
+    _, nx, ny = grid.shape
+    F = int(intrinsics.shape[0])
+    if valid is None:
+        return torch.ones(F, nx, ny, dtype=torch.bool)
+    W, H = image_size
+    xy = grid.cell_centers(torch.float64).reshape(-1, 2)
+    pts = torch.cat([torch.cat([xy, torch.full_like(xy[:, :1], float(z))], 1) for z in heights])  # [Z*X*Y, 3]
+    out = torch.empty(F, nx, ny, dtype=torch.bool)
+    for f in range(F):
+        seen = torch.zeros(len(pts), dtype=torch.bool)
+        shown = torch.zeros(len(pts), dtype=torch.bool)
+        for n in range(int(intrinsics.shape[1])):
+            E = extrinsics[f, n].to(torch.float64)
+            cam = (pts - E[:3, 3]) @ E[:3, :3]  # R^T (p - t): ego -> camera (OpenCV)
+            z = cam[:, 2]
+            uvw = cam @ intrinsics[f, n].to(torch.float64).T
+            front = z > 1e-3
+            u = torch.where(front, uvw[:, 0] / z.clamp(min=1e-3), torch.full_like(z, -1.0))
+            v = torch.where(front, uvw[:, 1] / z.clamp(min=1e-3), torch.full_like(z, -1.0))
+            inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+            ui, vi = u.clamp(0, W - 1).long(), v.clamp(0, H - 1).long()
+            ok = inside & valid[f, n, 0][vi, ui].cpu()
+            seen |= inside
+            shown |= ok
+        hole = (seen & ~shown).reshape(len(heights), nx, ny)
+        out[f] = ~hole.any(0)
+    return out
+
+
+def run_preview_transform(ctx: StageContext) -> dict[str, Any]:
+    """Every frame of the source test split re-rendered into one target rig; labels unchanged."""
+    r, info = ctx.recipe, ctx.stage.info
+    name = info["synthesizer"]
+    synth = _synthesizer(ctx, name)
+    data = ctx.prepared(ctx.dep("prepare"))
+    adapter = ctx.adapter("eval")  # the source test split comes from the evaluation data
+    split = r.data.split_for("eval", "test")
+    source = adapter.frames(split, served_rig(adapter, r, SOURCE))
+    if len(source) != len(data["images"]):
+        raise DataError(f"{ctx.stage.id}: the adapter now serves {len(source)} source test frames, the prepared "
+                        f"set has {len(data['images'])}; its data changed under the same options")
+    label = info["targets"][0]
+    rig = _target_rig(ctx, label)
+    torch.manual_seed(ctx.seed)  # for synthesizers that sample
+    total = len(source)
+
+    def frames():
+        for i in range(total):
+            out = synth.synthesize(source[i], rig)
+            check_synthesized(out, rig, name, i)
+            yield out
+            ctx.progress(i + 1, total)
+
+    # Synthesized frames keep the source boxes, so the source data's definition labels them.
+    out = pack_frames(frames(), r.grid, labels=prepared_labels(data))
+    out["target_index"] = torch.zeros(total, dtype=torch.long)
+    out["target_labels"] = [label]
+    save_prepared(out, ctx.out)
+    _preview_examples(ctx, adapter, split, source, rig, label, out)
+    valid = out["valid"]
+    return {"frames": total, "targets": [label], "split": split,
+            "valid_pixels": 1.0 if valid is None else float(valid.float().mean())}
+
+
+def _preview_examples(ctx: StageContext, adapter, split: str, source, rig, label: str, out: dict[str, Any]) -> None:
+    """Source view, synthesized view and (renderable data) the true target view of a few test frames."""
+    picked = example_indices(len(source), TRANSFORM_EXAMPLES)
+    rendered = None
+    if adapter.renders_any_rig:
+        try:
+            rendered = adapter.frames(split, rig)
+        except Exception:  # pictures are a bonus: a renderer hiccup must not fail the stage
+            rendered = None
+    ex: dict[str, Any] = {"source": [], "synthesized": [], "valid": [], "rendered": [], "target": []}
+    for i in picked:
+        ex["source"].append(data_u8(source[i].images))
+        ex["synthesized"].append(out["images"][i])
+        ex["valid"].append(out["valid"][i] if out["valid"] is not None else torch.ones_like(out["images"][i][:, :1], dtype=torch.bool))
+        ex["target"].append(label)
+        image = None
+        if rendered is not None:
+            try:
+                image = data_u8(rendered[i].images)
+            except Exception:  # as above
+                image = None
+        ex["rendered"].append(image if image is not None else torch.zeros_like(out["images"][i]))
+    ex = {k: (torch.stack(v) if v and isinstance(v[0], torch.Tensor) else v) for k, v in ex.items()}
+    torch.save(ex, ctx.out / EXAMPLES_FILE)
+
+
+def run_preview_evaluate(ctx: StageContext) -> dict[str, Any]:
+    """The IoU a model scores on synthesized target-rig frames: on all cells, and on the cells the
+    synthesized views cover (:func:`covered_cells`); ``metrics.json`` holds both, named."""
+    from torch.utils.data import default_collate
+    from torchmetrics.classification import BinaryJaccardIndex
+
+    from vrkit.training import IGNORE_INDEX, counted_cells
+    from vrkit.training.task import check_logits
+
+    r, stage = ctx.recipe, ctx.stage
+    exp = r.experiment(stage.info.get("model_experiment") or stage.info["experiment"])
+    spec = exp.train or r.train
+    model = load_model(r, ctx.dep("train"))
+    device = eval_device(r)
+    model.to(device).eval()
+    data = ctx.prepared(ctx.dep("transform"))
+    covered = covered_cells(data["valid"], data["intrinsics"], data["extrinsics"], r.grid, _native_size(data))
+    size = tuple(spec.image_size) if spec.image_size else None
+    if size is None or size == _native_size(data):
+        dataset: Dataset = PreparedSamples(data)
+    else:
+        from vrkit.training import BEVFrameDataset
+
+        dataset = BEVFrameDataset(PreparedFrames(data), r.grid, size, labels=prepared_labels(data))
+    names = r.grid.class_names
+    scores = {which: ([BinaryJaccardIndex(ignore_index=IGNORE_INDEX).to(device) for _ in names],
+                      BinaryJaccardIndex(ignore_index=IGNORE_INDEX).to(device)) for which in ("all", "covered")}
+    n = len(dataset)
+    batch_size = max(1, min(16, spec.batch_size * 2))
+    wanted = example_indices(n, int(r.outputs.examples))
+    kept: dict[int, torch.Tensor] = {}
+    positives = uncovered_positives = 0.0
+    with torch.inference_mode():
+        for start in range(0, n, batch_size):
+            idx = list(range(start, min(n, start + batch_size)))
+            batch = default_collate([dataset[i] for i in idx])
+            logits = model(batch["images"].to(device), batch["intrinsics"].to(device), batch["extrinsics"].to(device))
+            if start == 0:
+                check_logits(logits, model, len(idx))
+            prob = torch.sigmoid(logits.float())
+            target = batch["bev"].to(device).long()
+            if r.min_visibility > 0:
+                counted = counted_cells(target, batch["visibility"], r.min_visibility)
+                target = target.masked_fill(~counted, IGNORE_INDEX)
+            cover = covered[idx].to(device)[:, None].expand_as(target)
+            positives += float((target == 1).sum())
+            uncovered_positives += float(((target == 1) & ~cover).sum())
+            for which, t in (("all", target), ("covered", target.masked_fill(~cover, IGNORE_INDEX))):
+                per_class, total_metric = scores[which]
+                total_metric.update(prob, t)
+                for c, m in enumerate(per_class):
+                    m.update(prob[:, c], t[:, c])
+            for i in wanted:
+                if start <= i < start + len(idx):
+                    kept[i] = (prob[i - start] * 255).round().to(torch.uint8).cpu()
+            ctx.progress(idx[-1] + 1, n)
+
+    def result(which: str) -> tuple[float, dict[str, float]]:
+        per_class, total_metric = scores[which]
+        return float(total_metric.compute()), {name: float(m.compute()) for name, m in zip(names, per_class)}
+
+    iou, per_class = result("all")
+    iou_covered, per_class_covered = result("covered")
+    out = {"iou": iou, "iou_per_class": per_class, "iou_covered": iou_covered,
+           "iou_covered_per_class": per_class_covered,
+           "scoring": {"iou": "all cells", "iou_covered": "cells whose column (heights "
+                       f"{', '.join(f'{h:g}' for h in COVER_HEIGHTS)} m) the synthesized views show"},
+           "covered_cells": float(covered.float().mean()),
+           "uncovered_labelled": uncovered_positives / positives if positives else 0.0,
+           "frames": n, "classes": list(names), "calibration": "own", "min_visibility": r.min_visibility,
+           "synthesizer": stage.info.get("synthesizer"), "preview": True}
+    (ctx.out / METRICS_FILE).write_text(json.dumps(out, indent=2))
+    torch.save({"prob": torch.stack([kept[i] for i in wanted]) if wanted else torch.zeros(0), "index": wanted},
+               ctx.out / EXAMPLES_FILE)
+    return out
+
+
+def run_transform_stage(ctx: StageContext) -> dict[str, Any]:
+    """A transform stage: training frames for an nvs experiment, or a preview's test frames."""
+    return run_preview_transform(ctx) if ctx.stage.info.get("preview") else run_transform(ctx)
+
+
+def run_evaluate_stage(ctx: StageContext) -> dict[str, Any]:
+    """An evaluate stage: a model on a rig's own frames, or a preview on synthesized frames."""
+    return run_preview_evaluate(ctx) if ctx.stage.info.get("kind") == "preview" else run_evaluate(ctx)
+
+
 RUNNERS: dict[str, Callable[[StageContext], dict[str, Any]]] = {
     "prepare": run_prepare,
     "fit": run_fit,
-    "transform": run_transform,
+    "transform": run_transform_stage,
     "train": run_train,
-    "evaluate": run_evaluate,
+    "evaluate": run_evaluate_stage,
 }
