@@ -790,7 +790,7 @@ def run_preview_evaluate(ctx: StageContext) -> dict[str, Any]:
     iou_covered, per_class_covered = result("covered")
     out = {"iou": iou, "iou_per_class": per_class, "iou_covered": iou_covered,
            "iou_covered_per_class": per_class_covered,
-           "scoring": {"iou": "all cells", "iou_covered": "cells whose column (heights "
+           "scoring": {"iou": "all cells", "iou_covered": "covered cells: those whose column (heights "
                        f"{', '.join(f'{h:g}' for h in COVER_HEIGHTS)} m) the synthesized views show"},
            "covered_cells": float(covered.float().mean()),
            "uncovered_labelled": uncovered_positives / positives if positives else 0.0,
