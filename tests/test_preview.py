@@ -245,3 +245,45 @@ outputs: {{examples: 1, plots: false, html: false}}
     # The homography is exact for the rotation up to the strip it cannot fill; it predicts something.
     warped = {r["rig"]: r for r in rows if r["synthesizer"] == "homography"}
     assert warped["pitch-6"]["covered_cells"] < 1.0
+
+
+NUSC_RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "nuscenes_preview.yaml"
+
+
+@pytest.fixture(scope="module")
+def nuscenes_root(tmp_path_factory) -> Path:
+    """A town of the built-in world exported as a nuScenes-format data set (as `vrkit export nuscenes`)."""
+    from vrkit_nuscenes.export import export_nuscenes
+    from vrkit_procedural import ProceduralWorld
+
+    world = ProceduralWorld(seed=5, scenes={"train": 1, "val": 1}, frames_per_scene=2, image_size=(64, 32), blocks=1,
+                            moving_vehicles=3, pedestrians=0, lidar=False)
+    out = tmp_path_factory.mktemp("nusc") / "town5"
+    return export_nuscenes({"train": world.frames("train"), "val": world.frames("val")}, out, image_format="png")
+
+
+def test_nuscenes_preview_on_an_export_has_no_target_rig_stage(nuscenes_root, tmp_path, one_torch_thread):
+    from vrkit.registry import default_registry
+
+    options = {"stride": 8, "depth": [2.0, 18.0, 4.0], "channels": 8, "bev_channels": 8}
+    grid = BEVGrid(x=(0.0, 50.0), y=(-25.0, 25.0), resolution=0.5, classes={"vehicle": ["vehicle.*"]})
+    checkpoint = tmp_path / "model.pt"
+    torch.save(default_registry().create("bev_models", "lss", grid=grid, **options).state_dict(), checkpoint)
+    overrides = [f"data.options.root={nuscenes_root}", f"model.checkpoint={checkpoint}", "data.options.version=v1.0-vrkit",
+                 "data.options.ego_frame=camera", "data.options.image_size=[64, 32]",
+                 "rigs.source={preset: nuscenes_front, resize: [64, 32]}", f"model.options={json.dumps(options)}",
+                 "trainer.enable_progress_bar=false", "trainer.accelerator=cpu", "outputs.plots=false", "outputs.html=false"]
+    recipe = load_recipe(NUSC_RECIPE, overrides)
+    plan = build_plan(recipe)
+    # Only the source rig's test split is read; the targets exist only as synthesized frames.
+    assert [s.id for s in plan.of_kind("prepare")] == ["prepare/source/test"]
+    assert all(s.deps == ("prepare/source/test",) for s in plan.of_kind("transform"))
+    for s in plan.of_kind("evaluate"):
+        assert s.info["kind"] == "preview" or s.info["rig"] == "source", s.id
+    assert len([s for s in plan.of_kind("evaluate") if s.info["kind"] == "preview"]) == len(recipe.targets) == 8
+    out = tmp_path / "out"
+    execute(plan, recipe, out, quiet=True)
+    res = json.loads((out / "results.json").read_text())
+    rows = res["preview"]["rows"]
+    assert len(rows) == 8 and all(r["measured"] is None and r["source_iou"] is not None for r in rows)
+    assert "## Preview: predicted against measured IoU" in (out / "report.md").read_text()

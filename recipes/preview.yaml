@@ -1,0 +1,49 @@
+# Preview a rig before it exists: predict the source model's IoU on each target rig from the
+# source rig's test split re-rendered there (labels unchanged), and check the prediction against
+# the truth, which the built-in world can render. No download.
+#
+#   vrkit run recipes/preview.yaml              # outputs in runs/preview
+#   vrkit run recipes/preview.yaml --plan       # the stages
+#
+# Targets: pitch_sweep.yaml's eight pitch changes, two heights and a depth (recipes/paper_table1.yaml's).
+# The homography synthesizer is exact for rotations and previews every target; the Worldsheet
+# synthesizer (fitted once on the source training frames) previews the translations, where a
+# homography can only assume a flat world. The report's "Preview" section gives, per target,
+# the predicted IoU on all cells and on the cells the synthesized views cover, beside the
+# measured IoU, the error, Kendall's tau over the targets and plots against each rig delta.
+# The source model is pitch_sweep.yaml's (same data, model and training). docs/preview.md has
+# the measured table and its commands; three seeds: --set 'seeds=[0,1,2]'.
+
+include: base.yaml
+name: preview
+
+data:
+  options:
+    lidar: true              # the Worldsheet fit's depth supervision (as paper_table1_common.yaml)
+
+rigs:
+  sweeps:
+    - {pitch: [-8, -4, -2, -1, 1, 2, 4, 8]}
+  targets:
+    - {perturb: {height: 0.2}}   # height+0.20
+    - {perturb: {height: 0.8}}   # height+0.80
+    - {perturb: {depth: 1.5}}    # depth+1.50
+
+model:
+  name: lss
+  options: {bev_channels: 8}     # as pitch_sweep.yaml
+
+train:                           # as pitch_sweep.yaml
+  batch_size: 8
+  max_steps: 700
+  lr: 3.0e-3
+  schedule: onecycle
+
+synthesizers:
+  homography: {name: homography, options: {}}
+  worldsheet: {name: worldsheet, options: {max_steps: 1000}}
+
+experiments:
+  - {kind: source}               # evaluated on every target's own renders: the measured IoU
+  - {kind: preview, synthesizer: homography}
+  - {kind: preview, synthesizer: worldsheet, targets: [height+0.20, height+0.80, depth+1.50]}
