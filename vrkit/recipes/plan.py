@@ -12,11 +12,13 @@ prepare    split and rig: the source train and test sets, each  adapter (name, o
            own test split for the domain gap)
 fit        synthesizer whose class sets ``requires_fit``, seed  synthesizer, seed, trainer
 transform  synthesizer, target (or a multi-rig set), fraction,  synthesizer, target cameras,
-           seed                                                 fraction, seed
+           seed; for a preview, synthesizer and target: every    fraction (preview: split), seed
+           frame of the source test split
 train      experiment (and target / fraction where it trains    model, grid, train, trainer,
            one model each), seed                                seed, kind-specific settings
 evaluate   trained model and evaluation rig (and the val split  the calibration passed in
-           of NVS models with several fractions)
+           of NVS models with several fractions); for a         (preview: how it scores)
+           preview, model and synthesized target
 report     the whole run                                        outputs, experiments, targets
 ========== ==================================================== ===============================
 
@@ -29,6 +31,11 @@ patterns. With several ``seeds`` every seeded stage id ends in ``/seed<N>``
 (``train/oracle/pitch+4/seed1``); a seed's keys are the same whichever other seeds run beside
 it, so adding a seed reuses the others' stages. Identical work (say ``source`` and
 ``source_star`` both needing the source model) is one stage.
+
+A preview (``kind: preview``) adds no training of its own when it previews another experiment's
+model: its evaluations of that model on the source rig and (``measure``) on each target's own
+frames are that experiment's stages, by key. Without target-rig data (``measure: false``) it
+prepares nothing of any target: the targets exist only as synthesized frames.
 
 A runner must use only a stage's ``inputs``, its ``info`` labels and its dependencies' outputs,
 so that the key really covers everything the output depends on.
