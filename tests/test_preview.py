@@ -287,3 +287,15 @@ def test_nuscenes_preview_on_an_export_has_no_target_rig_stage(nuscenes_root, tm
     rows = res["preview"]["rows"]
     assert len(rows) == 8 and all(r["measured"] is None and r["source_iou"] is not None for r in rows)
     assert "## Preview: predicted against measured IoU" in (out / "report.md").read_text()
+
+
+def test_the_shipped_preview_recipe_plans_predictions_beside_measurements():
+    recipe = load_recipe(Path(__file__).resolve().parents[1] / "recipes" / "preview.yaml")
+    plan = build_plan(recipe)
+    previews = [s for s in plan.of_kind("evaluate") if s.info["kind"] == "preview"]
+    by_synth: dict[str, list[str]] = {}
+    for s in previews:
+        by_synth.setdefault(s.info["synthesizer"], []).append(s.info["rig"])
+        assert s.info["measured"] in plan and plan[s.info["measured"]].info["experiment"] == "source"
+    assert len(by_synth["homography"]) == 11 and sorted(by_synth["worldsheet"]) == ["depth+1.50", "height+0.20", "height+0.80"]
+    assert len(plan.of_kind("train")) == 1 and len(plan.of_kind("fit")) == 1
