@@ -52,6 +52,7 @@ def main() -> None:
     parser.add_argument("recipe")
     parser.add_argument("--out", required=True, help="the run folder")
     parser.add_argument("--set", action="append", default=[], help="the run's --set overrides")
+    parser.add_argument("--rig", action="append", default=[], help="only these targets (repeatable)")
     args = parser.parse_args()
 
     from vrkit.recipes import build_plan, load_recipe
@@ -67,6 +68,8 @@ def main() -> None:
     for stage in plan.of_kind("evaluate"):
         info = stage.info
         if info.get("kind") != "preview" or info.get("seed") != first or not info.get("measured"):
+            continue
+        if args.rig and info["rig"] not in args.rig:
             continue
         measured = plan[info["measured"]]
         need = [stage.deps[0], stage.deps[1], measured.deps[1]]
