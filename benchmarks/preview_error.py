@@ -57,7 +57,7 @@ def main() -> None:
 
     from vrkit.recipes import build_plan, load_recipe
     from vrkit.runner import stage_folders
-    from vrkit.runner.data import load_prepared
+    from vrkit.prepared import load_prepared
     from vrkit.runner.stages import covered_cells, load_model
 
     recipe = load_recipe(args.recipe, args.set)
