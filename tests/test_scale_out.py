@@ -111,6 +111,12 @@ def test_current_launch_reads_the_launchers_variables(monkeypatch, env, trainer,
     assert launch.external == bool(env or trainer.get("num_nodes", 1) > 1)
 
 
+def test_sync_batchnorm_on_cpu_is_refused_before_anything_runs(tmp_path):
+    done = vrkit_run(tmp_path / "run", *DDP, "trainer.sync_batchnorm=true", extra=("--plan",))
+    assert done.returncode == 2 and "trainer.sync_batchnorm" in done.stderr and "GPUs only" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
+
+
 # -- Lightning DDP inside a stage ------------------------------------------------------------
 
 

@@ -783,6 +783,10 @@ def _check_trainer_values(trainer: dict, ctx: Context) -> None:
     acc = trainer.get("accelerator")
     if acc is not None and not (isinstance(acc, str) and acc.lower() in _ACCELERATORS):
         raise ctx.error(("trainer", "accelerator"), f"expected one of {', '.join(_ACCELERATORS)}, got {acc!r}")
+    if trainer.get("sync_batchnorm") and isinstance(acc, str) and acc.lower() == "cpu":
+        # torch's SyncBatchNorm refuses CPU modules, after the data stages have run
+        raise ctx.error(("trainer", "sync_batchnorm"), "torch's SyncBatchNorm runs on GPUs only; drop it or use "
+                        "trainer.accelerator: gpu")
     prec = trainer.get("precision")
     if prec is not None and str(prec) not in _PRECISIONS:
         raise ctx.error(("trainer", "precision"), f"expected auto or one of {', '.join(_PRECISIONS[1:7])} (Lightning's names), got {prec!r}")
