@@ -102,11 +102,12 @@ _LAUNCH_VARS = ("RANK", "LOCAL_RANK", "NODE_RANK", "WORLD_SIZE", "MASTER_ADDR", 
 def test_current_launch_reads_the_launchers_variables(monkeypatch, env, trainer, rank, size, agent):
     from vrkit.runner.ddp import current_launch
 
-    for name in _LAUNCH_VARS:
-        monkeypatch.delenv(name, raising=False)
+    for name in _LAUNCH_VARS:  # set first, so that undo restores them even where Lightning writes os.environ itself
+        monkeypatch.setenv(name, "")
+        monkeypatch.delenv(name)
     for name, value in env.items():
         monkeypatch.setenv(name, value)
-    launch = current_launch(trainer)
+    launch = current_launch(trainer)  # SLURMEnvironment writes MASTER_ADDR and MASTER_PORT into os.environ
     assert (launch.rank, launch.size, launch.agent_store) == (rank, size, agent)
     assert launch.external == bool(env or trainer.get("num_nodes", 1) > 1)
 
@@ -125,7 +126,8 @@ def test_ddp_smoke_run_two_cpu_processes_only_rank_zero_writes(tmp_path, one_pro
     cwd, scratch = tmp_path / "cwd", tmp_path / "scratch"
     cwd.mkdir(), scratch.mkdir()
     out = cwd / "run"
-    done = vrkit_run(out, *DDP, cwd=cwd, env={"TMPDIR": str(scratch)})
+    # A MASTER_ADDR a shell left behind: Lightning starts both ranks here, so it must not be used.
+    done = vrkit_run(out, *DDP, cwd=cwd, env={"TMPDIR": str(scratch), "MASTER_ADDR": "node1"}, timeout=900)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert "being computed by another run" not in done.stderr  # the old deadlock's line
     trained = {sid: r["summary"] for sid, r in records(out).items() if r["kind"] == "train"}

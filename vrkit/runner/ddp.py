@@ -166,17 +166,23 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _job_environment(port: int) -> dict[str, str]:
+def _job_environment(port: int, local: bool) -> dict[str, str]:
+    """This process's environment for a job: the launcher's rank variables, the job's own port, and,
+    where Lightning starts every rank on this machine (``local``), this machine's address whatever
+    ``MASTER_ADDR`` a shell left behind."""
     env = dict(os.environ)
     env["MASTER_PORT"] = str(port)
-    env.setdefault("MASTER_ADDR", "127.0.0.1")
+    if local:
+        env["MASTER_ADDR"] = "127.0.0.1"
+    else:
+        env.setdefault("MASTER_ADDR", "127.0.0.1")
     env.pop(_AGENT_STORE_ENV, None)
     return env
 
 
-def _run_job(job_path: Path, port: int) -> int:
+def _run_job(job_path: Path, port: int, local: bool) -> int:
     """Run the job script on ``job_path`` with this process's rank variables; its exit code."""
-    process = subprocess.Popen([sys.executable, "-m", JOB_MODULE, str(job_path)], env=_job_environment(port))
+    process = subprocess.Popen([sys.executable, "-m", JOB_MODULE, str(job_path)], env=_job_environment(port, local))
     try:
         return process.wait()
     except BaseException:  # an interrupt or a killed run: the training must not live on without it
@@ -209,7 +215,7 @@ def compute_in_processes(recipe: Recipe, stage: Stage, deps: Mapping[str, Path],
         job_path.write_bytes(payload)
         if LEADER is not None:  # the other ranks of an outside launcher run it too
             LEADER.publish(payload)
-        code = _run_job(job_path, port)
+        code = _run_job(job_path, port, local=LEADER is None)
         result = Path(folder) / RESULT_FILE
         if not result.exists():
             raise VrkitError(f"stage {stage.id}: its {n} DDP training processes exited with code {code} before "
@@ -289,7 +295,7 @@ def follow(launch: Launch) -> int:
                 return 0
             job_path = Path(folder) / f"job-{n}.pkl"
             job_path.write_bytes(payload)
-            code = _run_job(job_path, pickle.loads(payload)["port"])
+            code = _run_job(job_path, pickle.loads(payload)["port"], local=False)
             if code != 0:
                 return code
             n += 1
