@@ -81,6 +81,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench_training_step import step_clock  # this folder is the script's first path entry
+
 HERE = Path(__file__).resolve().parent
 RECIPE = HERE.parent / "recipes" / "smoke.yaml"
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK")
@@ -257,24 +259,6 @@ def rig_file(tmp: Path, cameras: int) -> Path:
     return rig.save(tmp / f"rig_{cameras}cam.yaml")
 
 
-class StepClock:
-    """Wall milliseconds of each training step (a Lightning callback)."""
-
-    def __new__(cls):
-        import lightning as L
-
-        class _Clock(L.Callback):
-            def __init__(self):
-                self.times: list[float] = []
-                self._t = 0.0
-
-            def on_train_batch_start(self, *args):
-                self._t = time.perf_counter()
-
-            def on_train_batch_end(self, *args):
-                self.times.append((time.perf_counter() - self._t) * 1000)
-
-        return _Clock()
 
 
 def measure_config(cfg: Config, tmp: Path, steps: int, fit_steps: int, round_: int) -> dict[str, tuple[float, float | None]]:
@@ -330,7 +314,7 @@ def measure_config(cfg: Config, tmp: Path, steps: int, fit_steps: int, round_: i
     c = ctx(fit_id)
     L.seed_everything(0, workers=True, verbose=False)
     synth = recipe.synthesizers["worldsheet"].create()
-    clock = StepClock()
+    clock = step_clock()
     with Peak() as peak, quiet_lightning():
         synth.fit(S.source_train_frames(c), trainer={**recipe.fit_trainer, "enable_progress_bar": False, "callbacks": [clock]})
     out["fit worldsheet"] = (statistics.median(clock.times[1:] or clock.times) / 1000, peak.mb)
@@ -348,7 +332,7 @@ def measure_config(cfg: Config, tmp: Path, steps: int, fit_steps: int, round_: i
     c = ctx("train/source")
     L.seed_everything(0, workers=True, verbose=False)
     setup = S.training_setup(c)
-    clock = StepClock()
+    clock = step_clock()
     options = dict(setup.trainer_options, max_steps=steps, callbacks=[clock], enable_progress_bar=False)
     with Peak() as peak, quiet_lightning():
         L.Trainer(**options).fit(setup.task, train_dataloaders=setup.loader)

@@ -98,8 +98,9 @@ def profile_step(setup, batches, steps: int, sync) -> dict[str, list[float]]:
     return times
 
 
-def lightning_step(setup, steps: int) -> tuple[list[float], float]:
-    """Per-step wall milliseconds of ``trainer.fit`` and the time of the whole fit (seconds)."""
+def step_clock():
+    """A Lightning callback keeping the wall milliseconds of each training step in ``.times``
+    (``bench_scaling.py`` times its steps with it too)."""
     import lightning as L
 
     class Clock(L.Callback):
@@ -113,7 +114,12 @@ def lightning_step(setup, steps: int) -> tuple[list[float], float]:
         def on_train_batch_end(self, *args):
             self.times.append((time.perf_counter() - self._t) * 1000)
 
-    clock = Clock()
+    return Clock()
+
+
+def lightning_step(setup, steps: int) -> tuple[list[float], float]:
+    """Per-step wall milliseconds of ``trainer.fit`` and the time of the whole fit (seconds)."""
+    clock = step_clock()
     options = dict(setup.trainer_options, max_steps=steps, callbacks=[clock], enable_progress_bar=False)
     trainer = L.Trainer(**options)
     start = time.perf_counter()
