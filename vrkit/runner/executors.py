@@ -63,8 +63,8 @@ class Executor:
         """Release what the executor started (worker processes, a local Ray)."""
 
 
-def schedule(stages: Sequence[Stage], run: RunState, submit: Callable[[Stage, dict[str, Path]], Future], slots: int,
-             worker: str) -> None:
+def schedule(stages: Sequence[Stage], run: RunState, submit: Callable[[Stage, dict[str, Path]], Future],
+             slots: int) -> None:
     """Run ``stages`` through ``submit`` (a Future of ``(folder, computed)`` per stage), ``slots`` at
     a time, with the same progress lines for every executor that computes stages elsewhere."""
     from vrkit.runner import _count
@@ -128,7 +128,7 @@ class LocalExecutor(Executor):
         try:
             schedule(stages, run, lambda stage, deps: pool.submit(compute_in_worker, run.recipe, stage, deps,
                                                                   run.store.root, run.out, run.quiet),
-                     self.parallel, "worker")
+                     self.parallel)
         except KeyboardInterrupt:
             stop_workers(pool)  # what they were writing is left in .tmp folders, which the next run removes
             raise
@@ -293,14 +293,13 @@ class RayExecutor(Executor):
             return ref.future()
 
         try:
-            schedule(stages, run, submit, self.slots, "Ray task")
+            schedule(stages, run, submit, self.slots)
         except KeyboardInterrupt:
             for ref in refs.values():
                 ray.cancel(ref, force=True)
             raise
-        except ray.exceptions.RayTaskError as err:  # the stage's own exception, raised where it ran
-            cause = err.as_instanceof_cause()
-            raise (cause.cause if getattr(cause, "cause", None) is not None else cause) from None
+        except ray.exceptions.RayTaskError as err:  # the stage's own exception (one line), not Ray's wrapping of it
+            raise (err.cause if isinstance(err.cause, BaseException) else VrkitError(str(err).splitlines()[-1])) from None
         except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError) as err:
             raise VrkitError(f"a Ray worker died {RAY_RETRIES + 1} times computing a stage ({type(err).__name__}); the "
                              "stages finished before are kept, and a rerun resumes after them") from None
