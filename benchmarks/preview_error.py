@@ -5,8 +5,9 @@ For every preview evaluation of a finished run (first seed) whose target was als
 the target's true test frames (the same frames, by token, as the synthesized ones):
 
 - ``measured``: the true views with the target rig's labels (the measured IoU);
-- ``holes``: the true views with the synthesized views' holes blacked out (invalid pixels are
-  black in the synthesized images too): what the missing image edges cost;
+- ``holes``: the true views with the synthesized views' holes, shown as the preview shows them
+  (its ``holes``: filled from the nearest valid pixel, or black): what the missing image edges
+  cost;
 - ``labels``: the true views with the preview's labels, whose visibility filter is the source
   rig's (an object the source camera saw 10% of may be hidden from the target, and back);
 - ``holes+labels``: both;
@@ -55,6 +56,7 @@ def main() -> None:
     parser.add_argument("--rig", action="append", default=[], help="only these targets (repeatable)")
     args = parser.parse_args()
 
+    from vrkit.data.holes import fill_holes
     from vrkit.recipes import build_plan, load_recipe
     from vrkit.runner import stage_folders
     from vrkit.prepared import load_prepared
@@ -80,7 +82,9 @@ def main() -> None:
         if synth["tokens"] != true["tokens"]:
             raise SystemExit(f"{stage.id}: the synthesized and true frames are not the same moments")
         valid = synth["valid"]
-        holed = true["images"] if valid is None else true["images"] * valid.to(torch.uint8)
+        how = stage.inputs.get("holes", "black")
+        holed = fill_holes(true["images"] * valid.to(torch.uint8), valid, how) if valid is not None else true["images"]
+        shown = fill_holes(synth["images"], valid, how)
         size = (int(true["images"].shape[-1]), int(true["images"].shape[-2]))
         covered = covered_cells(valid, synth["intrinsics"], synth["extrinsics"], recipe.grid, size)
         mv = recipe.min_visibility
@@ -90,9 +94,9 @@ def main() -> None:
             "holes": (holed, K, E, true["bev"], true["visibility"]),
             "labels": (true["images"], K, E, synth["bev"], synth["visibility"]),
             "holes+labels": (holed, K, E, synth["bev"], synth["visibility"]),
-            "predicted": (synth["images"], synth["intrinsics"], synth["extrinsics"], synth["bev"], synth["visibility"]),
+            "predicted": (shown, synth["intrinsics"], synth["extrinsics"], synth["bev"], synth["visibility"]),
         }
-        row = {"preview": info["experiment"], "rig": info["rig"],
+        row = {"preview": info["experiment"], "rig": info["rig"], "holes": how,
                "valid_pixels": 1.0 if valid is None else float(valid.float().mean()),
                "covered_cells": float(covered.float().mean())}
         for name, (im, k, e, bev, vis) in variants.items():

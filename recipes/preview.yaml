@@ -19,7 +19,7 @@ name: preview
 
 data:
   options:
-    lidar: true              # the Worldsheet fit's depth supervision (as paper_table1_common.yaml)
+    lidar: [train]           # the Worldsheet fit's depth supervision; the test splits need none
 
 rigs:
   sweeps:

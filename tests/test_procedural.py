@@ -106,3 +106,21 @@ def test_vehicles_keep_their_part_colours_in_one_mesh_each():
         assert len(colours) >= 3 and (0.5, 0.5, 0.5) not in colours  # body, glass, tyres: not the default grey
     assert sum(tuple(np.round(_GLASS, 3)) in colours for colours in palettes) >= len(cars) // 2
     assert len({o.name.split("#")[0] for o in cars}) == len(cars)  # one object per vehicle
+
+
+def test_lidar_in_named_splits_only_and_the_same_images():
+    world = ProceduralWorld(**dict(SMALL, scenes={"train": 1, "test": 1}, lidar=["train"]))
+    everywhere = ProceduralWorld(**dict(SMALL, scenes={"train": 1, "test": 1}))
+    train, test = world.frames("train")[0], world.frames("test")[0]
+    assert train.lidar_points is not None and train.lidar_depth is not None
+    assert test.lidar_points is None and test.lidar_depth is None
+    assert torch.equal(test.images, everywhere.frames("test")[0].images)  # lidar changes no pixel
+    assert ProceduralWorld(**dict(SMALL, lidar=[])).frames("train")[0].lidar_points is None
+
+
+@pytest.mark.parametrize("value, message", [(["tset"], "unknown split 'tset'"), ("train", "a list of splits")])
+def test_bad_lidar_splits_are_refused(value, message):
+    from vrkit.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=message):
+        ProceduralWorld(**dict(SMALL, lidar=value))

@@ -15,6 +15,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -63,7 +64,10 @@ class ProceduralWorld(DatasetAdapter):
         moving_vehicles, pedestrians, parked_density: traffic.
         calibration_jitter: ``(degrees, metres)`` standard deviations of a per-scene jitter of
             the source rig's calibration (``(0, 0)``: off). Frames record the jittered rig.
-        lidar, lidar_azimuth_steps, label_range, shadows, cache: see :class:`FrameSettings`.
+        lidar: simulate the roof lidar (see :class:`FrameSettings`): true, false, or the splits to
+            simulate it in (``[train]``: depth supervision for a synthesizer fitted on the
+            training frames, without the cost of lidar rays in every test split).
+        lidar_azimuth_steps, label_range, shadows, cache: see :class:`FrameSettings`.
     """
 
     renders_any_rig = True
@@ -83,7 +87,7 @@ class ProceduralWorld(DatasetAdapter):
         pedestrians: int = 12,
         parked_density: float = 0.55,
         calibration_jitter: Sequence[float] = (0.0, 0.0),
-        lidar: bool = True,
+        lidar: bool | Sequence[str] = True,
         lidar_azimuth_steps: int = 1024,
         label_range: float = 60.0,
         shadows: bool = True,
@@ -119,6 +123,16 @@ class ProceduralWorld(DatasetAdapter):
         if len(jitter) != 2 or min(jitter) < 0:
             raise ConfigError(f"expected [degrees, metres] >= 0, got {list(calibration_jitter)}", key="calibration_jitter")
         self.calibration_jitter = jitter
+        if isinstance(lidar, bool):
+            self.lidar_splits = tuple(_SPLITS) if lidar else ()
+        else:
+            if isinstance(lidar, str) or not all(isinstance(v, str) for v in lidar):
+                raise ConfigError(f"expected true, false or a list of splits, got {lidar!r}", key="lidar")
+            unknown = [v for v in lidar if v not in _SPLITS]
+            if unknown:
+                raise ConfigError(f"unknown split {unknown[0]!r}; expected some of {list(_SPLITS)}", key="lidar")
+            self.lidar_splits = tuple(lidar)
+        lidar = bool(self.lidar_splits)  # frames of no split (scene_frames) have lidar where any split has
         self.settings = FrameSettings(lidar=lidar, lidar_azimuth_steps=int(lidar_azimuth_steps), label_range=float(label_range), shadows=shadows, cache=cache)
         self._loader = _LOADER
 
@@ -184,7 +198,8 @@ class ProceduralWorld(DatasetAdapter):
         entries = []
         for spec in self.scene_specs(split):
             entries += self._entries(spec, self.scene_rig(spec, rig))
-        return RenderedFrames(entries, self._loader, self.settings, "procedural", VERSION)
+        settings = dataclasses.replace(self.settings, lidar=split in self.lidar_splits)
+        return RenderedFrames(entries, self._loader, settings, "procedural", VERSION)
 
     def scene_frames(self, spec: SceneSpec | Mapping[str, Any], rig: RigSpec | None = None) -> Sequence[Frame]:
         """The frames of one scene (any town and traffic seed), as seen by ``rig``.

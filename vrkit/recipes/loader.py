@@ -681,7 +681,7 @@ def _build_experiments(cfg: dict, source, targets: list, synths: dict, adapter: 
         out.append(Experiment(
             kind=kind, name=name, targets=chosen, synthesizer=e.get("synthesizer"),
             fractions=tuple(e.get("fractions") or ()), multi_rig=bool(e.get("multi_rig", False)), bounds=bounds,
-            train=train, model_of=e.get("model_of"), measure=measure,
+            train=train, model_of=e.get("model_of"), measure=measure, holes=e.get("holes") or "nearest",
         ))
     return _resolve_model_of(cfg, out, ctx)
 

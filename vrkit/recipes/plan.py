@@ -501,8 +501,9 @@ class _Builder:
                 measured = self.evaluate(measured_id(label), model, label, model_exp, fraction=fraction, labels=labelled)
                 evals.append(measured)
             data = self.preview_transform(exp.synthesizer, label)
-            inputs = {"calibration": None, "min_visibility": r.min_visibility, "preview": PREVIEW_FORMAT}
-            info = {"experiment": exp.name, "kind": "preview", "rig": label, "deltas": r.deltas(label),
+            inputs = {"calibration": None, "min_visibility": r.min_visibility, "preview": PREVIEW_FORMAT,
+                      "holes": exp.holes}
+            info = {"experiment": exp.name, "kind": "preview", "rig": label, "deltas": r.deltas(label), "holes": exp.holes,
                     "fraction": None, "model": model, "seed": self.seed, "split": "test",
                     "synthesizer": exp.synthesizer, "model_of": model_exp.name if exp.model_of else None,
                     "model_experiment": model_exp.name, "measured": measured, "source_eval": source_eval}

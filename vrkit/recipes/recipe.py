@@ -143,6 +143,8 @@ class Experiment:
         model_of: the experiment whose model a preview predicts the IoU of; None: a source model
             (preview only).
         measure: a preview also evaluates its model on each target's own frames (preview only).
+        holes: how a preview shows the model the synthesized views' holes, one of
+            :data:`vrkit.data.holes.HOLE_FILLS` (preview only).
     """
 
     kind: str
@@ -155,9 +157,10 @@ class Experiment:
     train: "TrainSpec | None" = None
     model_of: str | None = None
     measure: bool = False
+    holes: str = "nearest"
 
     def to_dict(self) -> dict[str, Any]:
-        extra = {"model_of": self.model_of, "measure": self.measure} if self.kind == "preview" else {}
+        extra = {"model_of": self.model_of, "measure": self.measure, "holes": self.holes} if self.kind == "preview" else {}
         return {**extra,
             "kind": self.kind,
             "name": self.name,

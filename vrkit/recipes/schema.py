@@ -27,6 +27,7 @@ import re
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
+from vrkit.data.holes import HOLE_FILLS
 from vrkit.errors import ConfigError
 
 __all__ = [
@@ -546,6 +547,13 @@ EXPERIMENTS = Tagged(
                     "also evaluate the model on each target's own test frames and report the error of the "
                     "prediction; default: true where the evaluation data renders the target rigs, false otherwise "
                     "(then no target-rig data is read at all)",
+                ),
+                "holes": Field(
+                    Str(choices=HOLE_FILLS),
+                    "nearest",
+                    "how the model sees the pixels the synthesizer could not show (a band at the image edge "
+                    "after a pitch): nearest (each takes the colour of the nearest shown pixel) or black (as "
+                    "synthesized); a black band reads as a domain gap of its own",
                 ),
             },
             help="predict a model's IoU on each target rig from source-rig data alone: the source test split "

@@ -89,6 +89,7 @@ def preview_rows(evaluations: Sequence[tuple[Any, Mapping[str, Any]]]) -> list[d
             row[name] = float(deltas.get(name, 0.0))
         row["predicted"] = float(metrics["iou"])
         row["predicted_covered"] = None if metrics.get("iou_covered") is None else float(metrics["iou_covered"])
+        row["holes"] = metrics.get("holes", "black")  # evaluations from before the fill showed them black
         row["covered_cells"] = metrics.get("covered_cells")
         row["uncovered_labelled"] = metrics.get("uncovered_labelled")
         row["measured"] = None if measured is None else float(measured["iou"])
@@ -122,7 +123,8 @@ def summarize_previews(rows: Sequence[Mapping[str, Any]], target_order: Sequence
     for (exp, rig), cell in sorted(cells.items(), key=lambda kv: (kv[0][0], order.get(kv[0][1], len(order)))):
         first = cell[0]
         row: dict[str, Any] = {"row": "preview_summary", "experiment": exp, "synthesizer": first["synthesizer"],
-                               "model": first["model"], "rig": rig, **{d: first[d] for d in DELTA_NAMES},
+                               "model": first["model"], "rig": rig, "holes": first.get("holes"),
+                               **{d: first[d] for d in DELTA_NAMES},
                                "seeds": " ".join(str(r["seed"]) for r in sorted(cell, key=lambda r: r["seed"]))}
         for name in _SUMMARISED:
             values = [r.get(name) for r in cell]
@@ -168,6 +170,14 @@ def _pm(row: Mapping[str, Any], name: str, signed: bool = False) -> str:
     return ("+" + text) if signed and mean >= 0 else text
 
 
+def _holes_sentence(cells: Sequence[Mapping[str, Any]]) -> str:
+    how = {c["experiment"]: c.get("holes") or "black" for c in cells}
+    said = {"nearest": "filled from their nearest shown pixel", "black": "black, as synthesized"}
+    if len(set(how.values())) == 1:
+        return f"The model sees the holes {said.get(next(iter(how.values())), next(iter(how.values())))}."
+    return "The model sees the holes " + "; ".join(f"{said.get(h, h)} in {e}" for e, h in how.items()) + "."
+
+
 def preview_markdown(study: Mapping[str, Any], seeds: Sequence[int]) -> list[str]:
     """The report's preview section, as Markdown lines (empty without previews)."""
     cells, overall = study["cells"], study["overall"]
@@ -182,7 +192,8 @@ def preview_markdown(study: Mapping[str, Any], seeds: Sequence[int]) -> list[str
              "*Predicted (all cells)* scores every cell, as the measured IoU does; *predicted (covered cells)* leaves out "
              "the cells whose column (the ground and a car's height above it) falls into a hole of the synthesized views. "
              "*Measured* is the same model on the target rig's own test frames, where the data can render them; "
-             "*error* is predicted minus measured; *covered* is the share of cells the synthesized views cover." + spread, ""]
+             "*error* is predicted minus measured; *covered* is the share of cells the synthesized views cover. "
+             + _holes_sentence(cells) + spread, ""]
     table = ["| preview | model | target | source rig | predicted (all cells) | predicted (covered cells) | covered | measured "
              "| error (all cells) | error (covered cells) | predicted change (all cells) |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -22,12 +22,13 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import torch
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
+from vrkit.data.holes import fill_holes
 from vrkit.errors import ConfigError, DataError, PluginFailure, UnsupportedRigError
 from vrkit.recipes import SOURCE, Recipe, Stage
 from vrkit.prepared import (
@@ -538,33 +539,58 @@ def eval_device(recipe: Recipe) -> torch.device:
 
 
 def run_evaluate(ctx: StageContext) -> dict[str, Any]:
+    r, stage = ctx.recipe, ctx.stage
+    spec, _ = _train_spec(ctx)
+    model = load_model(r, ctx.dep("train"))
+    data = ctx.prepared(ctx.dep("prepare"))
+    calib_cams = stage.inputs.get("calibration")
+    calib_rig = None
+    if calib_cams is not None:  # source*: the calibration the source model was trained with
+        calib_rig = served_rig(ctx.adapter("train"), r, SOURCE)
+    scores, examples = score_model(ctx, model, _evaluation_samples(r, spec, data, calib_rig), spec)
+    result = {"iou": scores["all"]["iou"], "iou_per_class": scores["all"]["iou_per_class"], "frames": len(data["images"]),
+              "classes": list(r.grid.class_names), "calibration": "source" if calib_cams is not None else "own",
+              "min_visibility": r.min_visibility}
+    (ctx.out / METRICS_FILE).write_text(json.dumps(result, indent=2))
+    torch.save(examples, ctx.out / EXAMPLES_FILE)
+    return result
+
+
+def _evaluation_samples(r, spec, data: dict[str, Any], calibration_rig=None) -> Dataset:
+    """The prepared frames as the model is fed them: at the training image size, with the
+    calibration of ``calibration_rig`` (None: each frame's own)."""
+    size = tuple(spec.image_size) if spec.image_size else None
+    if size is None or size == _native_size(data):
+        calibration = None if calibration_rig is None else rig_calibration(calibration_rig, _native_size(data))
+        return PreparedSamples(data, calibration=calibration)
+    from vrkit.training import BEVFrameDataset
+
+    return BEVFrameDataset(PreparedFrames(data), r.grid, size, calibration_rig=calibration_rig, labels=prepared_labels(data))
+
+
+def score_model(ctx: StageContext, model, dataset: Dataset, spec,
+                cells: Mapping[str, torch.Tensor | None] | None = None) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
+    """The dataset-level IoU of ``model`` on ``dataset``, once per entry of ``cells``.
+
+    ``cells`` maps a scoring's name to the ``[F, X, Y]`` bool cells it counts (None: every
+    cell; default ``{"all": None}``); cells left out, like those of objects below the recipe's
+    visibility filter, are neither hits nor misses. Returns per scoring ``iou``,
+    ``iou_per_class`` and ``labelled`` (the positive cells it counted), and the examples file's
+    content (a few frames' probabilities).
+    """
     from torchmetrics.classification import BinaryJaccardIndex
 
     from vrkit.training import IGNORE_INDEX, counted_cells
     from vrkit.training.task import check_logits
 
-    r, stage = ctx.recipe, ctx.stage
-    spec, _ = _train_spec(ctx)
-    model = load_model(r, ctx.dep("train"))
+    r = ctx.recipe
+    cells = {"all": None} if cells is None else cells
     device = eval_device(r)
     model.to(device).eval()
-    data = ctx.prepared(ctx.dep("prepare"))
-    calib_cams = stage.inputs.get("calibration")
-    calibration, calib_rig = None, None
-    if calib_cams is not None:  # source*: the calibration the source model was trained with
-        calib_rig = served_rig(ctx.adapter("train"), r, SOURCE)
-        calibration = rig_calibration(calib_rig, _native_size(data))
-    size = tuple(spec.image_size) if spec.image_size else None
-    if size is None or size == _native_size(data):
-        dataset: Dataset = PreparedSamples(data, calibration=calibration)
-    else:
-        from vrkit.training import BEVFrameDataset
-
-        dataset = BEVFrameDataset(PreparedFrames(data), r.grid, size, calibration_rig=calib_rig, labels=prepared_labels(data))
     names = r.grid.class_names
-    # Cells of objects below the visibility filter are neither hits nor misses (IGNORE_INDEX).
-    metrics = [BinaryJaccardIndex(ignore_index=IGNORE_INDEX).to(device) for _ in range(len(names))]
-    total_metric = BinaryJaccardIndex(ignore_index=IGNORE_INDEX).to(device)
+    metrics = {which: ([BinaryJaccardIndex(ignore_index=IGNORE_INDEX).to(device) for _ in names],
+                       BinaryJaccardIndex(ignore_index=IGNORE_INDEX).to(device)) for which in cells}
+    labelled = dict.fromkeys(cells, 0.0)
     loader = DataLoader(dataset, batch_size=max(1, min(16, spec.batch_size * 2)), shuffle=False)
     n, done = len(dataset), 0
     wanted = example_indices(n, int(r.outputs.examples))
@@ -572,29 +598,35 @@ def run_evaluate(ctx: StageContext) -> dict[str, Any]:
     with torch.inference_mode():
         for batch in loader:
             logits = model(batch["images"].to(device), batch["intrinsics"].to(device), batch["extrinsics"].to(device))
+            count = len(batch["images"])
             if done == 0:
-                check_logits(logits, model, len(batch["images"]), ctx.recipe.model.label)
+                check_logits(logits, model, count, r.model.label)
             # Probabilities in [0, 1] make torchmetrics threshold at 0.5 = logits > 0, never guess.
             prob = torch.sigmoid(logits.float())
             target = batch["bev"].to(device).long()
             if r.min_visibility > 0:
                 counted = counted_cells(target, batch["visibility"], r.min_visibility)
                 target = target.masked_fill(~counted, IGNORE_INDEX)
-            total_metric.update(prob, target)
-            for c, m in enumerate(metrics):
-                m.update(prob[:, c], target[:, c])
+            for which, mask in cells.items():
+                t = target
+                if mask is not None:
+                    t = target.masked_fill(~mask[done:done + count].to(device)[:, None].expand_as(target), IGNORE_INDEX)
+                per_class, total_metric = metrics[which]
+                total_metric.update(prob, t)
+                for c, m in enumerate(per_class):
+                    m.update(prob[:, c], t[:, c])
+                labelled[which] += float((t == 1).sum())
             for i in wanted:
-                if done <= i < done + len(target):
+                if done <= i < done + count:
                     kept[i] = (prob[i - done] * 255).round().to(torch.uint8).cpu()
-            done += len(target)
+            done += count
             ctx.progress(done, n)
-    iou = {name: float(m.compute()) for name, m in zip(names, metrics)}
-    result = {"iou": float(total_metric.compute()), "iou_per_class": iou, "frames": n, "classes": list(names),
-              "calibration": "source" if calib_cams is not None else "own", "min_visibility": r.min_visibility}
-    (ctx.out / METRICS_FILE).write_text(json.dumps(result, indent=2))
-    torch.save({"prob": torch.stack([kept[i] for i in wanted]) if wanted else torch.zeros(0), "index": wanted},
-               ctx.out / EXAMPLES_FILE)
-    return result
+    scores = {which: {"iou": float(total_metric.compute()),
+                      "iou_per_class": {name: float(m.compute()) for name, m in zip(names, per_class)},
+                      "labelled": labelled[which]}
+              for which, (per_class, total_metric) in metrics.items()}
+    examples = {"prob": torch.stack([kept[i] for i in wanted]) if wanted else torch.zeros(0), "index": wanted}
+    return scores, examples
 
 
 def example_indices(n: int, count: int) -> list[int]:
@@ -729,77 +761,27 @@ def _preview_examples(ctx: StageContext, adapter, split: str, source, rig, label
 def run_preview_evaluate(ctx: StageContext) -> dict[str, Any]:
     """The IoU a model scores on synthesized target-rig frames: on all cells, and on the cells the
     synthesized views cover (:func:`covered_cells`); ``metrics.json`` holds both, named."""
-    from torch.utils.data import default_collate
-    from torchmetrics.classification import BinaryJaccardIndex
-
-    from vrkit.training import IGNORE_INDEX, counted_cells
-    from vrkit.training.task import check_logits
-
     r, stage = ctx.recipe, ctx.stage
     exp = r.experiment(stage.info.get("model_experiment") or stage.info["experiment"])
-    spec = exp.train or r.train
+    holes = stage.inputs.get("holes", "nearest")
     model = load_model(r, ctx.dep("train"))
-    device = eval_device(r)
-    model.to(device).eval()
     data = ctx.prepared(ctx.dep("transform"))
     covered = covered_cells(data["valid"], data["intrinsics"], data["extrinsics"], r.grid, _native_size(data))
-    size = tuple(spec.image_size) if spec.image_size else None
-    if size is None or size == _native_size(data):
-        dataset: Dataset = PreparedSamples(data)
-    else:
-        from vrkit.training import BEVFrameDataset
-
-        dataset = BEVFrameDataset(PreparedFrames(data), r.grid, size, labels=prepared_labels(data))
-    names = r.grid.class_names
-    scores = {which: ([BinaryJaccardIndex(ignore_index=IGNORE_INDEX).to(device) for _ in names],
-                      BinaryJaccardIndex(ignore_index=IGNORE_INDEX).to(device)) for which in ("all", "covered")}
-    n = len(dataset)
-    batch_size = max(1, min(16, spec.batch_size * 2))
-    wanted = example_indices(n, int(r.outputs.examples))
-    kept: dict[int, torch.Tensor] = {}
-    positives = uncovered_positives = 0.0
-    with torch.inference_mode():
-        for start in range(0, n, batch_size):
-            idx = list(range(start, min(n, start + batch_size)))
-            batch = default_collate([dataset[i] for i in idx])
-            logits = model(batch["images"].to(device), batch["intrinsics"].to(device), batch["extrinsics"].to(device))
-            if start == 0:
-                check_logits(logits, model, len(idx))
-            prob = torch.sigmoid(logits.float())
-            target = batch["bev"].to(device).long()
-            if r.min_visibility > 0:
-                counted = counted_cells(target, batch["visibility"], r.min_visibility)
-                target = target.masked_fill(~counted, IGNORE_INDEX)
-            cover = covered[idx].to(device)[:, None].expand_as(target)
-            positives += float((target == 1).sum())
-            uncovered_positives += float(((target == 1) & ~cover).sum())
-            for which, t in (("all", target), ("covered", target.masked_fill(~cover, IGNORE_INDEX))):
-                per_class, total_metric = scores[which]
-                total_metric.update(prob, t)
-                for c, m in enumerate(per_class):
-                    m.update(prob[:, c], t[:, c])
-            for i in wanted:
-                if start <= i < start + len(idx):
-                    kept[i] = (prob[i - start] * 255).round().to(torch.uint8).cpu()
-            ctx.progress(idx[-1] + 1, n)
-
-    def result(which: str) -> tuple[float, dict[str, float]]:
-        per_class, total_metric = scores[which]
-        return float(total_metric.compute()), {name: float(m.compute()) for name, m in zip(names, per_class)}
-
-    iou, per_class = result("all")
-    iou_covered, per_class_covered = result("covered")
-    out = {"iou": iou, "iou_per_class": per_class, "iou_covered": iou_covered,
-           "iou_covered_per_class": per_class_covered,
+    data = {**data, "images": fill_holes(data["images"], data["valid"], holes)}
+    scores, examples = score_model(ctx, model, _evaluation_samples(r, exp.train or r.train, data),
+                                   exp.train or r.train, {"all": None, "covered": covered})
+    every, shown = scores["all"], scores["covered"]
+    out = {"iou": every["iou"], "iou_per_class": every["iou_per_class"], "iou_covered": shown["iou"],
+           "iou_covered_per_class": shown["iou_per_class"],
            "scoring": {"iou": "all cells", "iou_covered": "covered cells: those whose column (heights "
                        f"{', '.join(f'{h:g}' for h in COVER_HEIGHTS)} m) the synthesized views show"},
+           "holes": holes,
            "covered_cells": float(covered.float().mean()),
-           "uncovered_labelled": uncovered_positives / positives if positives else 0.0,
-           "frames": n, "classes": list(names), "calibration": "own", "min_visibility": r.min_visibility,
-           "synthesizer": stage.info.get("synthesizer"), "preview": True}
+           "uncovered_labelled": 1.0 - shown["labelled"] / every["labelled"] if every["labelled"] else 0.0,
+           "frames": len(data["images"]), "classes": list(r.grid.class_names), "calibration": "own",
+           "min_visibility": r.min_visibility, "synthesizer": stage.info.get("synthesizer"), "preview": True}
     (ctx.out / METRICS_FILE).write_text(json.dumps(out, indent=2))
-    torch.save({"prob": torch.stack([kept[i] for i in wanted]) if wanted else torch.zeros(0), "index": wanted},
-               ctx.out / EXAMPLES_FILE)
+    torch.save(examples, ctx.out / EXAMPLES_FILE)
     return out
 
 
