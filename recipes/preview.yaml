@@ -41,7 +41,7 @@ train:                           # as pitch_sweep.yaml
 
 synthesizers:
   homography: {name: homography, options: {}}
-  worldsheet: {name: worldsheet, options: {max_steps: 1000}}
+  worldsheet: {name: worldsheet, options: {max_steps: 500}}   # half of paper_table1's fit: 5 minutes in all (docs/preview.md)
 
 experiments:
   - {kind: source}               # evaluated on every target's own renders: the measured IoU
