@@ -1,21 +1,21 @@
 """Where a preview's error comes from: the true target views, changed one way at a time towards
 the synthesized ones, scored by the same model.
 
-For every preview evaluation of a finished run (first seed) whose target was also measured, on
-the target's true test frames (the same frames, by token, as the synthesized ones):
+For every preview evaluation of a finished run whose target was also measured, on the target's
+true test frames (the same frames, by token, as the synthesized ones), IoU on all cells:
 
 - ``measured``: the true views with the target rig's labels (the measured IoU);
-- ``holes``: the true views with the synthesized views' holes, shown as the preview shows them
-  (its ``holes``: filled from the nearest valid pixel, or black): what the missing image edges
-  cost;
 - ``labels``: the true views with the preview's labels, whose visibility filter is the source
   rig's (an object the source camera saw 10% of may be hidden from the target, and back);
-- ``holes+labels``: both;
-- ``predicted``: the synthesized views with the preview's labels (the preview's own IoU).
+- ``holes black`` / ``holes filled``: the true views, preview labels, with the synthesized
+  views' holes blacked out, or filled from their nearest valid pixel (``holes: nearest``, what a
+  preview shows the model by default): what the missing image edges cost, either way;
+- ``predicted black`` / ``predicted filled``: the synthesized views, preview labels, with the
+  holes black or filled: the preview's own IoU under ``holes: black`` and ``holes: nearest``.
 
-``predicted - (holes+labels)`` is then what the synthesis itself (resampling, stretched texture,
-disocclusions, a flat-world guess for translations) costs, beyond the holes. Each is scored on
-all cells and on the covered cells of the preview.
+``predicted filled - holes filled`` is then what the synthesis itself (resampling, stretched
+texture, disocclusions, a flat-world guess for translations) costs, beyond the holes. Rows are
+per seed; the last table averages the seeds.
 
 Run: ``.venv/bin/python benchmarks/preview_error.py recipes/preview.yaml --out runs/preview``
 """
@@ -24,12 +24,15 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections import defaultdict
 
 import torch
 
+VARIANTS = ("measured", "labels", "holes black", "holes filled", "predicted black", "predicted filled")
 
-def score(model, images, K, E, bev, visibility, min_visibility, covered=None, batch=16):
-    """Dataset-level IoU (logits > 0) of ``model``, as :func:`vrkit.runner.stages.run_evaluate`."""
+
+def score(model, images, K, E, bev, visibility, min_visibility, batch=16):
+    """Dataset-level IoU (logits > 0) of ``model``, as :func:`vrkit.runner.stages.score_model`."""
     from torchmetrics.classification import BinaryJaccardIndex
 
     from vrkit.training import IGNORE_INDEX, counted_cells
@@ -42,8 +45,6 @@ def score(model, images, K, E, bev, visibility, min_visibility, covered=None, ba
             target = bev[sl].long()
             if min_visibility > 0:
                 target = target.masked_fill(~counted_cells(target, visibility[sl].float(), min_visibility), IGNORE_INDEX)
-            if covered is not None:
-                target = target.masked_fill(~covered[sl][:, None].expand_as(target), IGNORE_INDEX)
             metric.update(torch.sigmoid(logits.float()), target)
     return float(metric.compute())
 
@@ -57,19 +58,18 @@ def main() -> None:
     args = parser.parse_args()
 
     from vrkit.data.holes import fill_holes
+    from vrkit.prepared import load_prepared
     from vrkit.recipes import build_plan, load_recipe
     from vrkit.runner import stage_folders
-    from vrkit.prepared import load_prepared
-    from vrkit.runner.stages import covered_cells, load_model
+    from vrkit.runner.stages import load_model
 
     recipe = load_recipe(args.recipe, args.set)
     plan = build_plan(recipe)
     folders = stage_folders(plan, args.out, recipe)
-    first = recipe.seeds[0]
     rows = []
     for stage in plan.of_kind("evaluate"):
         info = stage.info
-        if info.get("kind") != "preview" or info.get("seed") != first or not info.get("measured"):
+        if info.get("kind") != "preview" or not info.get("measured"):
             continue
         if args.rig and info["rig"] not in args.rig:
             continue
@@ -82,39 +82,50 @@ def main() -> None:
         if synth["tokens"] != true["tokens"]:
             raise SystemExit(f"{stage.id}: the synthesized and true frames are not the same moments")
         valid = synth["valid"]
-        how = stage.inputs.get("holes", "black")
-        holed = fill_holes(true["images"] * valid.to(torch.uint8), valid, how) if valid is not None else true["images"]
-        shown = fill_holes(synth["images"], valid, how)
-        size = (int(true["images"].shape[-1]), int(true["images"].shape[-2]))
-        covered = covered_cells(valid, synth["intrinsics"], synth["extrinsics"], recipe.grid, size)
+        black = true["images"] if valid is None else true["images"] * valid.to(torch.uint8)
         mv = recipe.min_visibility
-        K, E = true["intrinsics"], true["extrinsics"]
+        K, E, Ks, Es = true["intrinsics"], true["extrinsics"], synth["intrinsics"], synth["extrinsics"]
+        own, preview = (true["bev"], true["visibility"]), (synth["bev"], synth["visibility"])
         variants = {
-            "measured": (true["images"], K, E, true["bev"], true["visibility"]),
-            "holes": (holed, K, E, true["bev"], true["visibility"]),
-            "labels": (true["images"], K, E, synth["bev"], synth["visibility"]),
-            "holes+labels": (holed, K, E, synth["bev"], synth["visibility"]),
-            "predicted": (shown, synth["intrinsics"], synth["extrinsics"], synth["bev"], synth["visibility"]),
+            "measured": (true["images"], K, E, *own),
+            "labels": (true["images"], K, E, *preview),
+            "holes black": (black, K, E, *preview),
+            "holes filled": (fill_holes(black, valid), K, E, *preview),
+            "predicted black": (synth["images"], Ks, Es, *preview),
+            "predicted filled": (fill_holes(synth["images"], valid), Ks, Es, *preview),
         }
-        row = {"preview": info["experiment"], "rig": info["rig"], "holes": how,
-               "valid_pixels": 1.0 if valid is None else float(valid.float().mean()),
-               "covered_cells": float(covered.float().mean())}
+        row = {"preview": info["experiment"], "rig": info["rig"], "seed": info["seed"],
+               "valid_pixels": 1.0 if valid is None else float(valid.float().mean())}
         for name, (im, k, e, bev, vis) in variants.items():
             row[name] = score(model, im, k, e, bev, vis, mv)
-            row[f"{name} (covered)"] = score(model, im, k, e, bev, vis, mv, covered)
         rows.append(row)
         print(json.dumps(row), flush=True)
-    names = ["measured", "holes", "labels", "holes+labels", "predicted"]
-    print("\n| preview | target | valid pixels | covered cells | " + " | ".join(names) + " | synthesis (predicted - holes+labels) |")
-    print("|---|---|---|---|" + "---|" * (len(names) + 1))
+
+    def table(rows, title):
+        print(f"\n{title}\n")
+        print("| preview | target | seeds | valid pixels | " + " | ".join(VARIANTS)
+              + " | error black | error filled | synthesis (predicted filled - holes filled) |")
+        print("|---|---|---|---|" + "---|" * (len(VARIANTS) + 3))
+        for r in rows:
+            print(f"| {r['preview']} | {r['rig']} | {r['seed']} | {100 * r['valid_pixels']:.0f}% | "
+                  + " | ".join(f"{r[n]:.3f}" for n in VARIANTS)
+                  + f" | {r['predicted black'] - r['measured']:+.3f} | {r['predicted filled'] - r['measured']:+.3f}"
+                  + f" | {r['predicted filled'] - r['holes filled']:+.3f} |")
+
+    table(rows, "Per seed:")
+    by_cell: dict[tuple[str, str], list[dict]] = defaultdict(list)
     for r in rows:
-        print(f"| {r['preview']} | {r['rig']} | {100 * r['valid_pixels']:.0f}% | {100 * r['covered_cells']:.0f}% | "
-              + " | ".join(f"{r[n]:.3f}" for n in names) + f" | {r['predicted'] - r['holes+labels']:+.3f} |")
-    print("\nOn covered cells:\n")
-    print("| preview | target | " + " | ".join(names) + " |")
-    print("|---|---|" + "---|" * len(names))
-    for r in rows:
-        print(f"| {r['preview']} | {r['rig']} | " + " | ".join(f"{r[n + ' (covered)']:.3f}" for n in names) + " |")
+        by_cell[(r["preview"], r["rig"])].append(r)
+    means = []
+    for (exp, rig), cell in by_cell.items():
+        mean = {k: sum(r[k] for r in cell) / len(cell) for k in ("valid_pixels", *VARIANTS)}
+        means.append({"preview": exp, "rig": rig, "seed": " ".join(str(r["seed"]) for r in cell), **mean})
+    table(means, "Mean over seeds (the errors are of the means, which equal the means of the errors):")
+    for exp in dict.fromkeys(r["preview"] for r in rows):
+        mine = [r for r in rows if r["preview"] == exp]
+        for which in ("black", "filled"):
+            mae = sum(abs(r[f"predicted {which}"] - r["measured"]) for r in mine) / len(mine)
+            print(f"{exp}: mean absolute error, holes {which}, over {len(mine)} (target, seed) pairs: {mae:.4f}")
 
 
 if __name__ == "__main__":
