@@ -86,3 +86,16 @@ def test_bev_model_inputs_are_checked_before_forward(rig):
         model(torch.rand(1, 3, 32, 64), K, E)
     with pytest.raises(ConfigError, match="grid must be a vrkit.BEVGrid"):
         _Mean(grid=(0, 10))
+
+
+def test_an_image_just_above_one_is_refused_with_its_own_value():
+    """A synthesized 1.0000001 is named as it is, not rounded to the 1 the check allows."""
+    from vrkit._checks import frame_problem
+    from vrkit.data.frame import Frame
+    from vrkit.testing.boring import boring_rig
+
+    rig = boring_rig(width=8, height=4)
+    images = torch.full((len(rig.cameras), 3, 4, 8), 0.5)
+    images[0, 0, 0, 0] = torch.nextafter(torch.tensor(1.0), torch.tensor(2.0))
+    problem = frame_problem(Frame(images=images, rig=rig), rig)
+    assert problem is not None and problem.found == "images with values in [0.5, 1.0000001]"

@@ -54,3 +54,4 @@ def test_bad_requests_are_refused():
         fill_holes(img, None, "blur")
     with pytest.raises(Exception, match="valid"):
         fill_holes(img, torch.ones(1, 1, 4, 5, dtype=torch.bool))
+

@@ -103,7 +103,13 @@ def frame_problem(out: object, target: object, require_valid: bool = False) -> P
         return Problem(f"a bool valid mask [{n}, 1, {h}, {w}]", "no valid mask")
     if out.valid is not None and (out.valid.dtype != torch.bool or list(out.valid.shape) != [n, 1, h, w]):
         return Problem(f"a bool valid mask [{n}, 1, {h}, {w}]", f"a {out.valid.dtype} valid mask {list(out.valid.shape)}")
-    lo, hi = float(out.images.min()), float(out.images.max())
-    if not (0.0 <= lo and hi <= 1.0):  # also false for NaN
-        return Problem("images in [0, 1]", f"images with values in [{lo:.3g}, {hi:.3g}]")
+    lo, hi = out.images.min(), out.images.max()
+    if not (0.0 <= float(lo) and float(hi) <= 1.0):  # also false for NaN
+        return Problem("images in [0, 1]", f"images with values in [{_shortest(lo)}, {_shortest(hi)}]")
     return None
+
+
+def _shortest(v: torch.Tensor) -> str:
+    """The shortest decimal that reads back as ``v``'s own value: 1.0000001 must not print as 1."""
+    x = v.detach().cpu()
+    return str(x.numpy()) if x.dtype in (torch.float16, torch.float32, torch.float64) else repr(float(x))
