@@ -2,8 +2,8 @@
 # source rig's test split re-rendered there (labels unchanged), and check the prediction against
 # the truth, which the built-in world can render. No download.
 #
-#   vrkit run recipes/preview.yaml              # outputs in runs/preview
-#   vrkit run recipes/preview.yaml --plan       # the stages
+#   vrkit run recipes/preview.yaml --parallel 2   # outputs in runs/preview; 4 min 54 s on two cores
+#   vrkit run recipes/preview.yaml --plan         # the stages
 #
 # Targets: pitch_sweep.yaml's eight pitch changes, two heights and a depth (recipes/paper_table1.yaml's).
 # The homography synthesizer is exact for rotations and previews every target; the Worldsheet
@@ -11,8 +11,10 @@
 # homography can only assume a flat world. The report's "Preview" section gives, per target,
 # the predicted IoU on all cells and on the cells the synthesized views cover, beside the
 # measured IoU, the error, Kendall's tau over the targets and plots against each rig delta.
-# The source model is pitch_sweep.yaml's (same data, model and training). docs/preview.md has
-# the measured table and its commands; three seeds: --set 'seeds=[0,1,2]'.
+# The model sees the synthesized views' holes filled from their nearest shown pixel (an
+# experiment's `holes: black` shows them as synthesized). The source model is pitch_sweep.yaml's
+# (same data, model and training). docs/preview.md has the measured tables and their commands;
+# recipes/preview_study.yaml is this recipe over three seeds and more targets.
 
 include: base.yaml
 name: preview

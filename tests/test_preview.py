@@ -133,6 +133,48 @@ def test_preview_runs_and_the_report_says_which_score_is_which(tmp_path):
     assert metrics["scoring"]["iou"] == "all cells" and "covered" in metrics["scoring"]["iou_covered"]
 
 
+class BlackPixelSpy(BoringBEVModel):
+    """Records, per forward pass, the share of pixels that are black in every channel."""
+
+    seen: list[float] = []
+
+    def forward(self, images, intrinsics, extrinsics):
+        BlackPixelSpy.seen.append(float((images == 0).all(dim=2).float().mean()))
+        return super().forward(images, intrinsics, extrinsics)
+
+
+@pytest.mark.parametrize("holes", ["nearest", "black"])
+def test_the_model_sees_the_holes_as_the_preview_says(tmp_path, holes):
+    reg = registry()
+    reg.register("bev_models", "spy", BlackPixelSpy)
+    text = BORING.replace("name: boring, options", "name: spy, options").replace(
+        "  - {kind: preview}", f"  - {{kind: preview, holes: {holes}}}")
+    recipe, plan = load(write(tmp_path, text), reg=reg)
+    previews = [s for s in plan.of_kind("evaluate") if s.info["kind"] == "preview"]
+    assert all(s.inputs["holes"] == holes for s in previews)
+    out = tmp_path / "out"
+    BlackPixelSpy.seen = []
+    execute(plan, recipe, out, quiet=True)
+    # The boring synthesizer leaves a strip black after a pitch; its source frames have no black pixel.
+    if holes == "black":
+        assert max(BlackPixelSpy.seen) > 0.02
+    else:
+        assert max(BlackPixelSpy.seen) == 0.0
+    rows = json.loads((out / "results.json").read_text())["preview"]["rows"]
+    assert {r["holes"] for r in rows} == {holes}
+    said = "filled from their nearest shown pixel" if holes == "nearest" else "black, as synthesized"
+    assert f"The model sees the holes {said}." in (out / "report.md").read_text()
+
+
+def test_previews_that_differ_in_holes_share_the_synthesized_frames(tmp_path):
+    text = BORING.replace("  - {kind: preview}", "  - {kind: preview}\n  - {kind: preview, name: dark, holes: black}")
+    recipe, plan = load(write(tmp_path, text))
+    a, b = plan["evaluate/preview_boring/pitch+4"], plan["evaluate/dark/pitch+4"]
+    assert a.deps == b.deps and a.key != b.key
+    with pytest.raises(ConfigError, match="unknown value 'blur'"):
+        load(write(tmp_path, BORING.replace("  - {kind: preview}", "  - {kind: preview, holes: blur}")))
+
+
 def test_a_preview_only_recipe_on_recorded_data_reads_no_target_rig_data(tmp_path):
     text = BORING.replace("adapter: boring", "adapter: recorded").replace("  - {kind: source}\n", "")
     recipe, plan = load(write(tmp_path, text))
