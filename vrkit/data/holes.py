@@ -41,37 +41,34 @@ def fill_holes(images: torch.Tensor, valid: torch.Tensor | None, how: str = "nea
     """
     if how not in HOLE_FILLS:
         raise ValueError(f"unknown hole fill {how!r}; expected one of {', '.join(HOLE_FILLS)}")
-    out = images.clone()
     if valid is None or how == "black":
-        return out
+        return images.clone()
     lead = [int(s) for s in images.shape[:-3]]
     dims = check_shape(images, [*lead, "C", "H", "W"], "images")
     check_shape(valid, [*lead, 1, dims["H"], dims["W"]], "valid")
-    H, W = dims["H"], dims["W"]
-    flat_out = out.reshape(-1, dims["C"], H, W)
+    C, H, W = dims["C"], dims["H"], dims["W"]
     flat_valid = valid.reshape(-1, H, W).cpu().numpy().astype(bool)
+    # Per image, the flat index of the pixel each pixel takes its value from (itself where valid),
+    # then one gather over every image.
+    source = np.broadcast_to(np.arange(H * W), (len(flat_valid), H * W)).copy()
     for k, ok in enumerate(flat_valid):
-        if ok.all() or not ok.any():
-            continue
-        source_y, source_x = _nearest_valid(ok)
-        hy, hx = np.nonzero(~ok)
-        hy_t, hx_t = torch.from_numpy(hy), torch.from_numpy(hx)
-        flat_out[k][:, hy_t, hx_t] = flat_out[k][:, torch.from_numpy(source_y[hy, hx]), torch.from_numpy(source_x[hy, hx])]
-    return flat_out.reshape(images.shape)
+        if not ok.all() and ok.any():
+            source[k] = _nearest_valid(ok).reshape(-1)
+    index = torch.from_numpy(source).to(images.device)[:, None, :].expand(-1, C, -1)
+    return images.reshape(-1, C, H * W).gather(2, index).reshape(images.shape)
 
 
-def _nearest_valid(ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per pixel, the row and column of the nearest True pixel of ``ok`` ``[H, W]``."""
+def _nearest_valid(ok: np.ndarray) -> np.ndarray:
+    """Per pixel, the flat index (row * W + column) of the nearest True pixel of ``ok`` ``[H, W]``."""
     import cv2  # here: recipes name HOLE_FILLS, and loading one need not load OpenCV
 
     # The distance transform measures from each non-zero pixel to the nearest zero one, and with
     # pixel labels gives every zero (valid) pixel a label of its own, shared by the pixels it is
-    # nearest to: a table from label to position turns that into coordinates.
+    # nearest to: a table from label to position turns that into indices.
     _, labels = cv2.distanceTransformWithLabels((~ok).astype(np.uint8), cv2.DIST_L2, 5,
                                                 labelType=cv2.DIST_LABEL_PIXEL)
-    vy, vx = np.nonzero(ok)
-    lab = labels[vy, vx]
-    to_y = np.zeros(int(labels.max()) + 1, dtype=np.int64)
-    to_x = np.zeros_like(to_y)
-    to_y[lab], to_x[lab] = vy, vx
-    return to_y[labels], to_x[labels]
+    flat_ok = ok.reshape(-1)
+    flat_labels = labels.reshape(-1)
+    to_index = np.zeros(int(flat_labels.max()) + 1, dtype=np.int64)
+    to_index[flat_labels[flat_ok]] = np.flatnonzero(flat_ok)
+    return to_index[labels]
