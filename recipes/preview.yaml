@@ -2,8 +2,9 @@
 # source rig's test split re-rendered there (labels unchanged), and check the prediction against
 # the truth, which the built-in world can render. No download.
 #
-#   vrkit run recipes/preview.yaml --parallel 2   # outputs in runs/preview; 4 min 54 s on two cores
-#   vrkit run recipes/preview.yaml --plan         # the stages
+#   vrkit run recipes/preview.yaml --parallel 2 # outputs in runs/preview; 4 to 5 min on two cores
+#   vrkit run recipes/preview.yaml              # one stage at a time: 4.5 to 5.5 min
+#   vrkit run recipes/preview.yaml --plan       # the stages
 #
 # Targets: pitch_sweep.yaml's eight pitch changes, two heights and a depth (recipes/paper_table1.yaml's).
 # The homography synthesizer is exact for rotations and previews every target; the Worldsheet
