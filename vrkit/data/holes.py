@@ -10,6 +10,7 @@ still says which pixels are real.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import torch
 
@@ -60,8 +61,6 @@ def fill_holes(images: torch.Tensor, valid: torch.Tensor | None, how: str = "nea
 
 def _nearest_valid(ok: np.ndarray) -> np.ndarray:
     """Per pixel, the flat index (row * W + column) of the nearest True pixel of ``ok`` ``[H, W]``."""
-    import cv2  # here: recipes name HOLE_FILLS, and loading one need not load OpenCV
-
     # The distance transform measures from each non-zero pixel to the nearest zero one, and with
     # pixel labels gives every zero (valid) pixel a label of its own, shared by the pixels it is
     # nearest to: a table from label to position turns that into indices.

@@ -174,7 +174,8 @@ def _holes_sentence(cells: Sequence[Mapping[str, Any]]) -> str:
     how = {c["experiment"]: c.get("holes") or "black" for c in cells}
     said = {"nearest": "filled from their nearest shown pixel", "black": "black, as synthesized"}
     if len(set(how.values())) == 1:
-        return f"The model sees the holes {said.get(next(iter(how.values())), next(iter(how.values())))}."
+        (only,) = set(how.values())
+        return f"The model sees the holes {said.get(only, only)}."
     return "The model sees the holes " + "; ".join(f"{said.get(h, h)} in {e}" for e, h in how.items()) + "."
 
 

@@ -763,13 +763,14 @@ def run_preview_evaluate(ctx: StageContext) -> dict[str, Any]:
     synthesized views cover (:func:`covered_cells`); ``metrics.json`` holds both, named."""
     r, stage = ctx.recipe, ctx.stage
     exp = r.experiment(stage.info.get("model_experiment") or stage.info["experiment"])
+    spec = exp.train or r.train
     holes = stage.inputs.get("holes", "nearest")
     model = load_model(r, ctx.dep("train"))
     data = ctx.prepared(ctx.dep("transform"))
     covered = covered_cells(data["valid"], data["intrinsics"], data["extrinsics"], r.grid, _native_size(data))
     data = {**data, "images": fill_holes(data["images"], data["valid"], holes)}
-    scores, examples = score_model(ctx, model, _evaluation_samples(r, exp.train or r.train, data),
-                                   exp.train or r.train, {"all": None, "covered": covered})
+    scores, examples = score_model(ctx, model, _evaluation_samples(r, spec, data), spec,
+                                   {"all": None, "covered": covered})
     every, shown = scores["all"], scores["covered"]
     out = {"iou": every["iou"], "iou_per_class": every["iou_per_class"], "iou_covered": shown["iou"],
            "iou_covered_per_class": shown["iou_per_class"],
