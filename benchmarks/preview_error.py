@@ -49,6 +49,32 @@ def score(model, images, K, E, bev, visibility, min_visibility, batch=16):
     return float(metric.compute())
 
 
+def measured_previews(recipe_path: str, overrides: list[str], out: str, rigs: list[str] | None = None):
+    """``(recipe, stage, model, synthesized, true)`` for every finished preview evaluation of the
+    run in ``out`` whose target was also measured (optionally only the targets ``rigs``): the
+    model, the synthesized frames and the target's true frames, the same moments by token."""
+    from vrkit.prepared import load_prepared
+    from vrkit.recipes import build_plan, load_recipe
+    from vrkit.runner import stage_folders
+    from vrkit.runner.stages import load_model
+
+    recipe = load_recipe(recipe_path, overrides)
+    plan = build_plan(recipe)
+    folders = stage_folders(plan, out, recipe)
+    for stage in plan.of_kind("evaluate"):
+        info = stage.info
+        if info.get("kind") != "preview" or not info.get("measured") or (rigs and info["rig"] not in rigs):
+            continue
+        measured = plan[info["measured"]]
+        if any(folders.get(d) is None for d in (stage.deps[0], stage.deps[1], measured.deps[1])):
+            continue
+        model = load_model(recipe, folders[stage.deps[0]]).eval()
+        synth, true = load_prepared(folders[stage.deps[1]]), load_prepared(folders[measured.deps[1]])
+        if synth["tokens"] != true["tokens"]:
+            raise SystemExit(f"{stage.id}: the synthesized and true frames are not the same moments")
+        yield recipe, stage, model, synth, true
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("recipe")
@@ -58,29 +84,10 @@ def main() -> None:
     args = parser.parse_args()
 
     from vrkit.data.holes import fill_holes
-    from vrkit.prepared import load_prepared
-    from vrkit.recipes import build_plan, load_recipe
-    from vrkit.runner import stage_folders
-    from vrkit.runner.stages import load_model
 
-    recipe = load_recipe(args.recipe, args.set)
-    plan = build_plan(recipe)
-    folders = stage_folders(plan, args.out, recipe)
     rows = []
-    for stage in plan.of_kind("evaluate"):
+    for recipe, stage, model, synth, true in measured_previews(args.recipe, args.set, args.out, args.rig):
         info = stage.info
-        if info.get("kind") != "preview" or not info.get("measured"):
-            continue
-        if args.rig and info["rig"] not in args.rig:
-            continue
-        measured = plan[info["measured"]]
-        need = [stage.deps[0], stage.deps[1], measured.deps[1]]
-        if any(folders.get(d) is None for d in need):
-            continue
-        model = load_model(recipe, folders[stage.deps[0]]).eval()
-        synth, true = load_prepared(folders[stage.deps[1]]), load_prepared(folders[measured.deps[1]])
-        if synth["tokens"] != true["tokens"]:
-            raise SystemExit(f"{stage.id}: the synthesized and true frames are not the same moments")
         valid = synth["valid"]
         black = true["images"] if valid is None else true["images"] * valid.to(torch.uint8)
         mv = recipe.min_visibility

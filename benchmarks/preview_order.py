@@ -54,28 +54,14 @@ def main() -> None:
     parser.add_argument("--resamples", type=int, default=2000)
     args = parser.parse_args()
 
+    from preview_error import measured_previews  # this folder's script: its finished-preview walk
+
     from vrkit.data.holes import fill_holes
-    from vrkit.prepared import load_prepared
-    from vrkit.recipes import build_plan, load_recipe
-    from vrkit.runner import stage_folders
-    from vrkit.runner.stages import load_model
 
     targets = [t.strip() for t in args.targets.split(",") if t.strip()]
-    recipe = load_recipe(args.recipe, args.set)
-    plan = build_plan(recipe)
-    folders = stage_folders(plan, args.out, recipe)
-    mv = recipe.min_visibility
     found: dict[tuple[str, int], dict[str, tuple]] = {}
-    for stage in plan.of_kind("evaluate"):
-        info = stage.info
-        if info.get("kind") != "preview" or not info.get("measured") or info["rig"] not in targets:
-            continue
-        measured = plan[info["measured"]]
-        need = [stage.deps[0], stage.deps[1], measured.deps[1]]
-        if any(folders.get(d) is None for d in need):
-            continue
-        model = load_model(recipe, folders[stage.deps[0]]).eval()
-        synth, true = load_prepared(folders[stage.deps[1]]), load_prepared(folders[measured.deps[1]])
+    for recipe, stage, model, synth, true in measured_previews(args.recipe, args.set, args.out, targets):
+        info, mv = stage.info, recipe.min_visibility
         shown = fill_holes(synth["images"], synth["valid"], stage.inputs.get("holes", "black"))
         found.setdefault((info["experiment"], info["seed"]), {})[info["rig"]] = (
             per_frame_counts(model, true["images"], true["intrinsics"], true["extrinsics"], true["bev"], true["visibility"], mv),
