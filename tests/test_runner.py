@@ -378,6 +378,14 @@ def test_synthesized_images_outside_the_unit_range_are_refused(tmp_path, monkeyp
     assert list((tmp_path / "out" / "logs").glob("transform-*.log"))
 
 
+def test_a_previews_synthesized_images_outside_the_unit_range_name_the_plugin(tmp_path, monkeypatch, capsys):
+    code, err = _cli(tmp_path, monkeypatch, capsys, "synthesizers", Overbright,
+                     ["synthesizers={odd: {name: odd}}", "experiments=[{kind: source}, {kind: preview, synthesizer: odd}]"])
+    assert code == 2 and len(err) == 1
+    assert err[0].startswith("vrkit: error: stage transform/odd/pitch-4/preview: synthesizers plugin 'odd' returned images "
+                             "with values in [0.1, ")
+
+
 def test_an_exception_inside_a_plugin_is_one_line_and_a_log_file(tmp_path, monkeypatch, capsys):
     code, err = _cli(tmp_path, monkeypatch, capsys, "bev_models", Crashes, ["model.name=odd", "experiments=[{kind: source}]"])
     assert code == 2 and len(err) == 1

@@ -30,7 +30,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from vrkit.data.holes import fill_holes
 from vrkit.errors import ConfigError, DataError, PluginFailure, UnsupportedRigError
-from vrkit.recipes import SOURCE, Recipe, Stage
+from vrkit.recipes import SOURCE, PluginRef, Recipe, Stage
 from vrkit.prepared import (
     PreparedFrames,
     PreparedSamples,
@@ -277,7 +277,7 @@ def run_transform(ctx: StageContext) -> dict[str, Any]:
     def frames():
         for k, (i, t) in enumerate(zip(chosen, which)):
             out = synth.synthesize(source[int(i)], rigs[int(t)])
-            check_synthesized(out, rigs[int(t)], ctx.recipe.synthesizers[info["synthesizer"]].label, int(i))
+            check_synthesized(out, rigs[int(t)], ctx.recipe.synthesizers[info["synthesizer"]], int(i))
             yield out
             ctx.progress(k + 1, total)
 
@@ -290,16 +290,16 @@ def run_transform(ctx: StageContext) -> dict[str, Any]:
     return {"frames": total, "of": len(source), "targets": labels}
 
 
-def check_synthesized(out: Any, target: Any, plugin: str, index: int) -> None:
+def check_synthesized(out: Any, target: Any, plugin: PluginRef, index: int) -> None:
     """Raise :class:`~vrkit.errors.PluginFailure` unless the synthesizer's frame (from source frame
     ``index``) is of ``target``'s rig and size, with images in [0, 1] and a bool valid mask:
-    what its interface promises, and what training would otherwise silently take. ``plugin``
-    names it (``PluginRef.label``)."""
+    what its interface promises, and what training would otherwise silently take. ``plugin`` is
+    the recipe's reference to the synthesizer, which names it as registered."""
     from vrkit._checks import frame_problem
 
     problem = frame_problem(out, target)
     if problem is not None:
-        raise PluginFailure(f"{plugin} returned {problem.found} for source frame {index}; expected {problem.expected}")
+        raise PluginFailure(f"{plugin.label} returned {problem.found} for source frame {index}; expected {problem.expected}")
 
 
 def _target_rig(ctx: StageContext, label: str):
@@ -717,7 +717,7 @@ def run_preview_transform(ctx: StageContext) -> dict[str, Any]:
     def frames():
         for i in range(total):
             out = synth.synthesize(source[i], rig)
-            check_synthesized(out, rig, name, i)
+            check_synthesized(out, rig, r.synthesizers[name], i)
             yield out
             ctx.progress(i + 1, total)
 
