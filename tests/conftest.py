@@ -4,6 +4,8 @@ Renders, generated data sets and stage outputs are cached under ``$VRKIT_CACHE``
 user's cache would let one run's leftovers hide a bug (or a slow path) in the next.
 """
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -26,3 +28,16 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def nuscenes_town(tmp_path_factory) -> Path:
+    """Another town of the built-in world (seed 5) exported as a nuScenes-format data set (as
+    `vrkit export nuscenes`): train and val, two frames each, 64x32, no lidar."""
+    from vrkit_nuscenes.export import export_nuscenes
+    from vrkit_procedural import ProceduralWorld
+
+    world = ProceduralWorld(seed=5, scenes={"train": 1, "val": 1}, frames_per_scene=2, image_size=(64, 32), blocks=1,
+                            moving_vehicles=3, pedestrians=0, lidar=False)
+    out = tmp_path_factory.mktemp("nusc") / "town5"
+    return export_nuscenes({"train": world.frames("train"), "val": world.frames("val")}, out, image_format="png")

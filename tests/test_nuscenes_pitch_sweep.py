@@ -18,18 +18,6 @@ RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "nuscenes_pitch_sweep
 TINY_WORLD = "{scenes: {train: 1, test: 1}, frames_per_scene: 2, image_size: [64, 32], blocks: 1, moving_vehicles: 3, pedestrians: 0, lidar: false}"
 
 
-@pytest.fixture(scope="module")
-def nuscenes_root(tmp_path_factory) -> Path:
-    """Another town of the built-in world (seed 5), exported as a nuScenes-format data set."""
-    from vrkit_nuscenes.export import export_nuscenes
-    from vrkit_procedural import ProceduralWorld
-
-    world = ProceduralWorld(seed=5, scenes={"train": 1, "val": 1}, frames_per_scene=2, image_size=(64, 32), blocks=1,
-                            moving_vehicles=3, pedestrians=0, lidar=False)
-    out = tmp_path_factory.mktemp("nusc") / "town5"
-    return export_nuscenes({"train": world.frames("train"), "val": world.frames("val")}, out, image_format="png")
-
-
 def tiny(root: Path) -> list[str]:
     return [
         f"data.options.root={root}", "data.options.version=v1.0-vrkit", "data.options.ego_frame=camera", "data.options.image_size=[64, 32]",
@@ -49,8 +37,8 @@ def test_the_root_is_required_with_one_clear_line():
         stages.build_adapter(recipe, "train")
 
 
-def test_trains_on_nuscenes_format_and_evaluates_in_the_built_in_world(nuscenes_root, tmp_path, one_torch_thread):
-    recipe = load_recipe(RECIPE, tiny(nuscenes_root))
+def test_trains_on_nuscenes_format_and_evaluates_in_the_built_in_world(nuscenes_town, tmp_path, one_torch_thread):
+    recipe = load_recipe(RECIPE, tiny(nuscenes_town))
     plan = build_plan(recipe)
     adapters = {s.id: s.inputs["adapter"].name for s in plan.of_kind("prepare")}
     assert adapters["prepare/source/train"] == adapters["prepare/source/test_train_data"] == "nuscenes"

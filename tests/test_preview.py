@@ -292,26 +292,14 @@ outputs: {{examples: 1, plots: false, html: false}}
 NUSC_RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "nuscenes_preview.yaml"
 
 
-@pytest.fixture(scope="module")
-def nuscenes_root(tmp_path_factory) -> Path:
-    """A town of the built-in world exported as a nuScenes-format data set (as `vrkit export nuscenes`)."""
-    from vrkit_nuscenes.export import export_nuscenes
-    from vrkit_procedural import ProceduralWorld
-
-    world = ProceduralWorld(seed=5, scenes={"train": 1, "val": 1}, frames_per_scene=2, image_size=(64, 32), blocks=1,
-                            moving_vehicles=3, pedestrians=0, lidar=False)
-    out = tmp_path_factory.mktemp("nusc") / "town5"
-    return export_nuscenes({"train": world.frames("train"), "val": world.frames("val")}, out, image_format="png")
-
-
-def test_nuscenes_preview_on_an_export_has_no_target_rig_stage(nuscenes_root, tmp_path, one_torch_thread):
+def test_nuscenes_preview_on_an_export_has_no_target_rig_stage(nuscenes_town, tmp_path, one_torch_thread):
     from vrkit.registry import default_registry
 
     options = {"stride": 8, "depth": [2.0, 18.0, 4.0], "channels": 8, "bev_channels": 8}
     grid = BEVGrid(x=(0.0, 50.0), y=(-25.0, 25.0), resolution=0.5, classes={"vehicle": ["vehicle.*"]})
     checkpoint = tmp_path / "model.pt"
     torch.save(default_registry().create("bev_models", "lss", grid=grid, **options).state_dict(), checkpoint)
-    overrides = [f"data.options.root={nuscenes_root}", f"model.checkpoint={checkpoint}", "data.options.version=v1.0-vrkit",
+    overrides = [f"data.options.root={nuscenes_town}", f"model.checkpoint={checkpoint}", "data.options.version=v1.0-vrkit",
                  "data.options.ego_frame=camera", "data.options.image_size=[64, 32]",
                  "rigs.source={preset: nuscenes_front, resize: [64, 32]}", f"model.options={json.dumps(options)}",
                  "trainer.enable_progress_bar=false", "trainer.accelerator=cpu", "outputs.plots=false", "outputs.html=false"]
