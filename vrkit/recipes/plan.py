@@ -326,16 +326,19 @@ class _Builder:
             {"synthesizer": synth, "seed": self.seed},
         )
 
+    def _synthesis_inputs(self, synth: str, split: str) -> list[str]:
+        """What a transform by ``synth`` of the source rig's ``split`` reads: that split, and the
+        synthesizer's fit where it needs one."""
+        deps = [self.prepare(SOURCE, split)]  # the split joins the plan before the fit does
+        fitted = self.fit(synth)
+        return deps + ([fitted] if fitted else [])
+
     def transform(self, synth: str, labels: Sequence[str], fraction: float, group: str) -> str:
         r = self.recipe
-        deps = [self.prepare(SOURCE, "train")]
-        fitted = self.fit(synth)
-        if fitted:
-            deps.append(fitted)
         return self.add(
             f"transform/{synth}/{group}/{fraction:g}{self.tag}",
             "transform",
-            deps,
+            self._synthesis_inputs(synth, "train"),
             {
                 "synthesizer": r.synthesizers[synth],
                 "targets": [_cameras(r.rig(t)) for t in labels],
@@ -447,14 +450,10 @@ class _Builder:
     def preview_transform(self, synth: str, label: str) -> str:
         """The source rig's test split re-rendered into rig ``label``, every frame, labels unchanged."""
         r = self.recipe
-        deps = [self.prepare(SOURCE, "test")]
-        fitted = self.fit(synth)
-        if fitted:
-            deps.append(fitted)
         return self.add(
             f"transform/{synth}/{label}/{PREVIEW}{self.tag}",
             "transform",
-            deps,
+            self._synthesis_inputs(synth, "test"),
             {"synthesizer": r.synthesizers[synth], "targets": [_cameras(r.rig(label))], "split": "test",
              "seed": self.seed},
             {"synthesizer": synth, "targets": [label], "fraction": 1.0, "seed": self.seed, "preview": True},
