@@ -31,6 +31,7 @@ from vrkit.recipes.schema import DELTA_NAMES
 from vrkit.report.figures import bev_picture, camera_picture, delta_plot, example_row, png
 from vrkit.report.imported import agrees, read_results
 from vrkit.report.preview import PREVIEW_KIND, preview_markdown, preview_rows, preview_series, summarize_previews
+from vrkit.report.preview import SCORES as PREVIEW_SCORES
 from vrkit.report.stats import ALPHA, FAMILY_METHOD, INTERVAL_METHOD, TEST_METHOD, holm, paired_test
 from vrkit.report.tables import (
     VAL_BEST,
@@ -39,6 +40,7 @@ from vrkit.report.tables import (
     make_rows,
     markdown_table,
     mean_gaps,
+    moved_deltas,
     total_gaps,
     rows_to_csv,
     rows_to_json,
@@ -109,7 +111,7 @@ def plot_series(rows: list[dict], delta: str) -> dict[str, list[tuple[float, ...
     series: dict[str, list[tuple[float, ...]]] = {}
     source_row = next((r for r in rows if r["kind"] == "source" and r["rig"] == SOURCE), None)
     for r in rows:
-        moved = [d for d in DELTA_NAMES if abs(r[d]) > 1e-12]
+        moved = moved_deltas(r)
         if r["rig"] == SOURCE or not moved:
             series.setdefault(r["method"], []).append(point(0.0, r))
         elif delta in moved:
@@ -243,22 +245,21 @@ def write_report(plan: Any, recipe: Recipe, out: str | Path, eval_folders: Mappi
                                                      "preview": {"rows": clean_rows(previews),
                                                                  "summary": clean_rows(preview_study["cells"]),
                                                                  "overall": preview_study["overall"],
-                                                                 "scores": {"predicted": "all cells",
-                                                                            "predicted_covered": "covered cells"}},
+                                                                 "scores": dict(PREVIEW_SCORES)},
                                                      "fraction_choice": study["fraction_choice_list"],
                                                      "comparisons": study["comparisons"]}))
 
     plots: dict[str, bytes] = {}
     shown = study["shown"]
+    bars = " (bars: 95% interval over seeds)" if len(recipe.seeds) > 1 else ""
     if recipe.outputs.plots and shown:
-        moving = [d for d in DELTA_NAMES if any(abs(r[d]) > 1e-12 for r in shown)]
-        bars = " (bars: 95% interval over seeds)" if len(recipe.seeds) > 1 else ""
-        for d in moving:
+        moving = {d for r in shown for d in moved_deltas(r)}
+        for d in [d for d in DELTA_NAMES if d in moving]:
             plots[d] = delta_plot(d, plot_series(shown, d), title=f"{recipe.name}: IoU against {d}{bars}")
             _write(out / "plots" / f"iou_vs_{d}.png", plots[d])
     if recipe.outputs.plots and preview_study["cells"]:
-        bars = " (bars: 95% interval over seeds)" if len(recipe.seeds) > 1 else ""
-        for d in [d for d in DELTA_NAMES if any(abs(c[d]) > 1e-12 for c in preview_study["cells"])]:
+        moving = {d for c in preview_study["cells"] for d in moved_deltas(c)}
+        for d in [d for d in DELTA_NAMES if d in moving]:
             series = preview_series(preview_study["cells"], d)
             if series:
                 plots[f"preview_{d}"] = delta_plot(d, series, title=f"{recipe.name}: predicted and measured IoU against {d}{bars}")

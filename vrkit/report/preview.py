@@ -28,7 +28,7 @@ from typing import Any, Mapping, Sequence
 
 from vrkit.recipes.schema import DELTA_NAMES
 from vrkit.report.stats import summarize
-from vrkit.report.tables import plus_minus
+from vrkit.report.tables import moved_deltas, plus_minus
 from vrkit.rig.rig import deltas_to_recipe
 
 __all__ = ["PREVIEW_KIND", "kendall_tau", "preview_rows", "summarize_previews", "preview_markdown", "preview_series",
@@ -213,11 +213,9 @@ def preview_markdown(study: Mapping[str, Any], seeds: Sequence[int]) -> list[str
                  "| Kendall's tau (covered cells) | exact order (all / covered) |",
                  "|---|---|---|---|---|---|---|"]
         for o in measured:
-            def pm(name: str) -> str:
-                return "" if o.get(name) is None else plus_minus(o[name], o.get(f"{name}_half"))
             n = len(o["seeds"])
-            table.append(f"| {o['experiment']} | {len(o['targets'])} | {pm('mae')} | {pm('mae_covered')} | {pm('tau')} "
-                         f"| {pm('tau_covered')} | {o['exact_order']}/{n} / {o['exact_order_covered']}/{n} |")
+            table.append(f"| {o['experiment']} | {len(o['targets'])} | {_pm(o, 'mae')} | {_pm(o, 'mae_covered')} "
+                         f"| {_pm(o, 'tau')} | {_pm(o, 'tau_covered')} | {o['exact_order']}/{n} / {o['exact_order_covered']}/{n} |")
         lines += ["\n".join(table), ""]
     return lines
 
@@ -238,8 +236,7 @@ def preview_series(cells: Sequence[Mapping[str, Any]], delta: str) -> dict[str, 
         pts.append((x, c[field]) if half is None else (x, c[field], half))
 
     for c in cells:
-        moved = [d for d in DELTA_NAMES if abs(c[d]) > 1e-12]
-        if delta not in moved:
+        if delta not in moved_deltas(c):
             continue
         x = c[delta]
         add(f"{c['experiment']}: predicted (all cells)", x, c, "predicted")

@@ -39,7 +39,7 @@ from vrkit.rig.rig import deltas_to_recipe
 
 __all__ = ["ResultRow", "make_rows", "add_gap", "rows_to_csv", "rows_to_json", "markdown_table", "MIN_GAP", "KEY_FIELD", "method_name",
            "summarize_rows", "clean_rows", "select_fractions", "with_val_choice", "mean_gaps", "total_gaps", "compare_methods", "VAL_BEST",
-           "plus_minus"]
+           "plus_minus", "moved_deltas"]
 
 #: The per-seed row field holding the evaluate stage's key.
 KEY_FIELD = "key"
@@ -278,6 +278,11 @@ def compare_methods(rows: Sequence[ResultRow], pairs: Sequence[tuple[str, str]])
             test = paired_test([ra[s] for s in seeds], [rb[s] for s in seeds])
             out.append({"rig": rig, "a": a, "b": b, "seeds": seeds, **test})
     return out
+
+
+def moved_deltas(row: Mapping[str, Any]) -> list[str]:
+    """The deltas (of ``DELTA_NAMES``) in which ``row``'s rig differs from the source rig."""
+    return [d for d in DELTA_NAMES if abs(row[d]) > 1e-12]
 
 
 def plus_minus(mean: float | None, half: float | None, digits: int = 3, percent: bool = False) -> str:
