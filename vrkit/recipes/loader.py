@@ -608,6 +608,9 @@ def _relative(rig, source) -> dict[str, float]:
 def _build_experiments(cfg: dict, source, targets: list, synths: dict, adapter: PluginRef,
                        ctx: Context) -> list[Experiment]:
     names = [t.name for t in targets]
+    # Whether the data has frames of a target rig (rendered, or recorded under its name): what
+    # oracles train on and previews measure against.
+    serves_targets = bool(getattr(adapter.cls, "renders_any_rig", False) or getattr(adapter.cls, "serves_named_rigs", False))
     out: list[Experiment] = []
     explicit = [e["name"] for e in cfg["experiments"] if e["name"]]
     taken: set[str] = set()
@@ -642,8 +645,7 @@ def _build_experiments(cfg: dict, source, targets: list, synths: dict, adapter: 
                 if rig.camera_names != source.camera_names:
                     raise ctx.error((*where, "targets"), f"{kind} needs target rigs with the source's cameras "
                                     f"{list(source.camera_names)}; {t!r} has {list(rig.camera_names)}")
-        if kind == "oracle" and adapter.cls is not None and not (
-                getattr(adapter.cls, "renders_any_rig", False) or getattr(adapter.cls, "serves_named_rigs", False)):
+        if kind == "oracle" and adapter.cls is not None and not serves_targets:
             raise ctx.error((*where, "kind"), f"oracle needs training frames of each target rig, and the data adapter "
                             f"{adapter.name!r} serves only its recorded rig (neither renders_any_rig nor serves_named_rigs)")
         bounds = None
@@ -656,11 +658,9 @@ def _build_experiments(cfg: dict, source, targets: list, synths: dict, adapter: 
                 raise ctx.error((*where, "fractions"), f"duplicate fractions in {e['fractions']}")
         measure = False
         if kind == "preview":
-            renders = adapter.cls is not None and (getattr(adapter.cls, "renders_any_rig", False)
-                                                   or getattr(adapter.cls, "serves_named_rigs", False))
             if e["measure"] is None:
-                e["measure"] = bool(renders)
-            elif e["measure"] and not renders:
+                e["measure"] = serves_targets
+            elif e["measure"] and not serves_targets:
                 raise ctx.error((*where, "measure"), f"measuring needs each target rig's own test frames, and the data "
                                 f"adapter {adapter.name!r} serves only its recorded rig; set measure: false")
             measure = bool(e["measure"])
